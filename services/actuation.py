@@ -89,7 +89,7 @@ class ActuationService(Service):
             if ref_msg["t"] > now + limit:  # echoes a sample time from the future: refuse it
                 self.counters["future_refs"] = self.counters.get("future_refs", 0) + 1
                 continue
-            self.buffer.add(ref_msg["t"], arrived - self.clock.epoch, ref_msg)
+            self.buffer.add(ref_msg["t"], arrived - self.clock.epoch, ref_msg["force_ref"])
         if self.state == "running":
             newest = self.buffer.newest
             # stale by its echoed sample time or by its arrival: either way, not fresh
@@ -109,15 +109,14 @@ class ActuationService(Service):
         est = self.est
         if est is None:
             return
-        chosen = self.buffer.select(est.t)
-        ref = chosen[2] if chosen is not None else None
+        ref = self.buffer.at(est.t)
         force_ref = force_ff = math.nan
         if self.state == "armed":
             force_ref = force_ff = self.hold_force
             self.command = self.actuation.step(est, force_ref, force_ff)
         elif self.state == "running":
             assert ref is not None
-            force_ref = ref["force_ref"]
+            force_ref = ref.force
             force_ff = self.actuation.feedforward_reference(force_ref)
             self.command = self.actuation.step(est, force_ref, force_ff)
         elif self.state in ("safe", "stopped") and self.enabled:
@@ -132,7 +131,7 @@ class ActuationService(Service):
         self._publish_command(est.t, force_ref, force_ff)
         newest = self.buffer.newest
         if self.state == "running" and ref is not None and newest is not None and fresh:
-            age = est.t - ref["t"]
+            age = est.t - ref.t_echo
             round_trip = newest[1] - newest[0]
             if 0.0 <= age < 10.0 and -10.0 < round_trip < 10.0:
                 self.smooth_state, smoothed = self.smoother.step(self.smooth_state, age)
@@ -167,7 +166,8 @@ class ActuationService(Service):
     def status(self) -> dict[str, object]:
         return {"reason": getattr(self, "reason", ""),
                 "enabled": getattr(self, "enabled", False),
-                "latency": getattr(getattr(self, "smooth_state", None), "latency", 0.0)}
+                "latency": getattr(getattr(self, "smooth_state", None), "latency", 0.0),
+                "references": dict(self.buffer.counts) if hasattr(self, "buffer") else {}}
 
 
 def main(argv: list[str] | None = None) -> int:

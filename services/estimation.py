@@ -2,8 +2,9 @@
 
 The local path's horizon is the actuator delay (``service.actuator_delay``, default
 ``predictor.horizon``); the substructure's input is predicted by that plus the loop latency
-the actuation measures (the ``latency`` stream), smoothed; ``service.fixed_horizon`` turns the
-adaptation off.
+the actuation measures (the ``latency`` stream), smoothed; ``service.fixed_horizon`` (or
+``predictor.adaptive = false``) turns the adaptation off, leaving ``horizon +
+predictor.fixed_latency``.
 """
 
 from __future__ import annotations

@@ -4,6 +4,8 @@ to absolute deadlines and counts overruns (STYLE 7)."""
 from __future__ import annotations
 
 import math
+import time
+from typing import Any
 
 from rthm.bus import Deadlines, Service, main_for
 from rthm.loop import Sensing
@@ -14,6 +16,7 @@ from rthm.rig.virtual import calibration_of
 class SensingService(Service):
     name = "sensing"
     SAMPLE_OFFSET = 0.0015  # s after the grid instant: the frame of that instant has arrived
+    FRAME_WAIT = 0.25  # of a period: how long a late frame of the grid instant is waited for
 
     def setup(self) -> None:
         self.publisher("state")
@@ -27,13 +30,18 @@ class SensingService(Service):
         self.ticks = Deadlines(self.clock, T, start=math.ceil(self.clock.now() / T) * T
                                + self.SAMPLE_OFFSET)
         self.counters["stale_frames"] = 0
+        self.counters["late_frames"] = 0
         self.state = "running"
 
     def loop_once(self) -> bool:
-        self.ticks.wait(self.stop)
+        instant = self.ticks.wait(self.stop) - self.SAMPLE_OFFSET
         if self.stop.is_set():
             return False
         version, raw = self.frames.take(self._version)
+        if raw is not None and raw["t"] < instant - 1e-6:
+            # the rig's frame of this instant is late (scheduling): wait a little for it, so
+            # the sample stays on the grid rather than one stream period early
+            version, raw = self._wait_for_frame(instant, version, raw)
         if raw is None:
             self.counters["stale_frames"] += 1
             return True
@@ -47,6 +55,21 @@ class SensingService(Service):
                      theta_M=m.theta_M, period=self.period)
         self.counters["overruns"] = self.ticks.overruns
         return True
+
+    def _wait_for_frame(self, instant: float, version: int,
+                        raw: dict[str, Any]) -> tuple[int, dict[str, Any]]:
+        """(version, newest frame) once one at or after ``instant`` is in, or after
+        FRAME_WAIT."""
+        give_up = time.monotonic() + self.FRAME_WAIT * self.period
+        while raw["t"] < instant - 1e-6:
+            left = give_up - time.monotonic()
+            if left <= 0 or self.stop.is_set():
+                self.counters["late_frames"] += 1
+                break
+            newer_version, newer = self.frames.wait(version, timeout=left)
+            if newer is not None:
+                version, raw = newer_version, newer
+        return version, raw
 
     def status(self) -> dict[str, object]:
         lateness = getattr(self, "ticks", None)

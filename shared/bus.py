@@ -78,7 +78,7 @@ class ServiceSettings:
     safe_hold: float = 0.5  # actuation: hold pretension this long before disabling [s]
     stream_period: float = 0.004  # virtual rig: raw frame period [s]
     actuator_delay: float = -1.0  # estimation: h_act [s]; < 0 takes predictor.horizon
-    fixed_horizon: bool = False  # estimation: ignore the measured latency
+    fixed_horizon: bool = False  # estimation: predictor.fixed_latency, not the measured one
     zenoh: ZenohSettings = field(default_factory=ZenohSettings)
 
 

@@ -164,7 +164,10 @@ class PredictorConfig:
     predict_reference: bool = _p(True, "-", "also extrapolate a load-case force reference "
                                  "(command prediction, 12.1.3)")
     adaptive: bool = _p(True, "-", "predict the substructure's input by horizon + the measured "
-                        "loop latency (DESIGN §4); false: by horizon alone")
+                        "loop latency (DESIGN §4); false: by horizon + fixed_latency")
+    fixed_latency: float = _p(0.0, "s", "the latency term of a fixed horizon (adaptive off), "
+                              "e.g. the loop latency measured with no added delay", lo=0.0,
+                              hi=10.0)
     latency_window: int = _p(25, "-", "samples in the running median of the measured latency",
                              lo=1, hi=10000)
     latency_rate: float = _p(0.05, "s/s", "largest rate of change of the latency estimate",

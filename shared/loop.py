@@ -125,7 +125,8 @@ class Estimation:
 
     The local path (the feedforward's wheel angle) is predicted by the actuator delay
     ``horizon``; the substructure's input by ``horizon + L̂`` where L̂ is the measured loop
-    latency, smoothed (DESIGN §4), unless the horizon is fixed.
+    latency, smoothed (DESIGN §4), or by ``horizon + predictor.fixed_latency`` when the
+    horizon is fixed.
     """
 
     def __init__(self, config: Config, *, x_ref: float, adaptive: bool = True,
@@ -144,6 +145,7 @@ class Estimation:
         self.samples = c.predictor.samples
         self.weights = _Weights(c.predictor.degree, c.predictor.samples, T)
         self.adaptive = adaptive
+        self.fixed_latency = c.predictor.fixed_latency
         self.latency_filter = HorizonEstimator(
             dt=T, window=c.predictor.latency_window, max_rate=c.predictor.latency_rate
         )
@@ -182,7 +184,7 @@ class Estimation:
         self.history[-1] = theta_w
         self.count += 1
         h = self.horizon
-        h_sub = h + (self.latency_state.latency if self.adaptive else 0.0)
+        h_sub = h + (self.latency_state.latency if self.adaptive else self.fixed_latency)
         warm = self.count >= self.samples
         theta_pred = float(self.weights(h) @ self.history) if warm and h > 0 else theta_w
         theta_sub = float(self.weights(h_sub) @ self.history) if warm and h_sub > 0 else theta_w
@@ -242,52 +244,113 @@ class NumericalSubstructure:
         return float(self.scale.force_to_model(float(y[0]))), F_ext
 
 
+@dataclass(frozen=True)
+class Reference:
+    """The force reference to act on for one state, from :meth:`ReferenceBuffer.at`."""
+
+    t_echo: float  # the sample time it stands for [s]
+    force: float  # [N]
+    extra: Any  # what came with the nearest reference at or before ``t_echo``
+    kind: str  # "exact", "interpolated", "extrapolated" or "held"
+
+
 class ReferenceBuffer:
     """Force references by the sample time they echo; the one in use has a steady age.
 
     A reference computed from the sample at ``t`` arrives a round trip later. The actuation
-    uses, for the state at ``t_k``, the reference echoing ``t_k − n·T``, where ``n`` is the
+    uses, for the state at ``t_k``, the reference for ``t_k − n·T``, where ``n`` is the
     smallest whole number of periods that covers the median round trip plus ``margin`` (0 when
-    the reference comes back within the same tick, as in a co-located MIL run). A steady age
+    the reference comes back within the same tick, as in a co-located MIL run); it goes down
+    again only when one period fewer covers it with ``hysteresis`` periods to spare. A steady age
     is what the substructure's horizon (horizon + age) can compensate; taking whichever
     reference happens to be newest would switch between ages from tick to tick.
+
+    References rarely echo exactly ``t_k − n·T`` on a real network: a state sampled off the
+    period grid, or one late reference, would otherwise make the age jump by a period, and a
+    force step of a period's worth of change excites the lightly damped physical mode. So the
+    force is interpolated linearly between the references either side of ``t_k − n·T`` and,
+    when the reference for it is late, extrapolated by a straight line through the newest
+    ``fit`` references for up to ``extrapolate`` periods; beyond that the newest one is held
+    (its age then grows, and the staleness limit of the actuation takes over). On the force
+    references of a distributed Case I run, the line through the newest two missed the late
+    reference by 0.8/1.5/2.6 mN (RMS) at 1/2/3 periods late, holding by 29/56/84 mN; lines
+    through 3, 4 or 6 references missed by more.
     """
 
     def __init__(self, period: float, *, window: int = 25, margin: float = 0.002,
-                 capacity: int = 256) -> None:
+                 capacity: int = 256, extrapolate: int = 5, fit: int = 2,
+                 hysteresis: float = 0.25) -> None:
         self.period = period
+        self.hysteresis = hysteresis
         self.margin = margin
         self.capacity = capacity
         self.window = window
-        self.refs: list[tuple[float, float, Any]] = []  # (t_echo, arrival, value), by t_echo
+        self.extrapolate = extrapolate
+        self.fit = fit
+        self.refs: list[tuple[float, float, float, Any]] = []  # (t_echo, arrival, force, extra)
         self.round_trips: list[float] = []
         self.periods = 0
+        self.counts = {"exact": 0, "interpolated": 0, "extrapolated": 0, "held": 0}
 
-    def add(self, t_echo: float, arrival: float, value: Any) -> None:
+    def add(self, t_echo: float, arrival: float, force: float, extra: Any = None) -> None:
         if self.refs and t_echo <= self.refs[-1][0]:
             return  # stale or duplicate: sample times only move forward
-        self.refs.append((t_echo, arrival, value))
+        self.refs.append((t_echo, arrival, force, extra))
         if len(self.refs) > self.capacity:
             del self.refs[: len(self.refs) - self.capacity]
         rt = max(0.0, arrival - t_echo)
         self.round_trips = [*self.round_trips, rt][-self.window:]
         ordered = sorted(self.round_trips)
         median = ordered[len(ordered) // 2]
-        self.periods = 0 if median <= 1e-9 else math.ceil((median + self.margin) / self.period)
+        if median <= 1e-9:
+            self.periods = 0
+            return
+        need = math.ceil((median + self.margin) / self.period)
+        # up at once (the reference would not be there); down only with a quarter period to
+        # spare, so a median hovering at a period boundary does not flip the age to and fro
+        spare = math.ceil((median + self.margin + self.hysteresis * self.period) / self.period)
+        if need > self.periods:
+            self.periods = need
+        elif spare < self.periods:
+            self.periods = spare
 
     @property
-    def newest(self) -> tuple[float, float, Any] | None:
+    def newest(self) -> tuple[float, float, float, Any] | None:
         return self.refs[-1] if self.refs else None
 
-    def select(self, t_state: float) -> tuple[float, float, Any] | None:
-        """(t_echo, arrival, value) of the reference to act on at ``t_state``, or None."""
-        target = t_state - self.periods * self.period + 1e-9
-        chosen = None
-        for ref in reversed(self.refs):
-            if ref[0] <= target:
-                chosen = ref
-                break
-        return chosen if chosen is not None else (self.refs[0] if self.refs else None)
+    def at(self, t_state: float) -> Reference | None:
+        """The reference to act on at ``t_state``, or None before the first one."""
+        refs = self.refs
+        if not refs:
+            return None
+        target = t_state - self.periods * self.period
+        eps = 1e-9
+        if target < refs[0][0] - eps:
+            return self._pick("held", refs[0][0], refs[0][2], refs[0][3])
+        newest = refs[-1]
+        if target > newest[0] + eps:
+            late = target - newest[0]
+            if late > self.extrapolate * self.period + eps or len(refs) < 2:
+                return self._pick("held", newest[0], newest[2], newest[3])
+            pts = refs[-self.fit:]
+            ts = np.array([r[0] for r in pts]) - newest[0]
+            fs = np.array([r[2] for r in pts])
+            slope, intercept = np.polyfit(ts, fs, 1)
+            return self._pick("extrapolated", target, float(intercept + slope * late),
+                              newest[3])
+        for i in range(len(refs) - 1, -1, -1):
+            t0, _, f0, x0 = refs[i]
+            if t0 <= target + eps:
+                if abs(t0 - target) <= eps or i == len(refs) - 1:
+                    return self._pick("exact", t0, f0, x0)
+                t1, _, f1, _ = refs[i + 1]
+                w = (target - t0) / (t1 - t0)
+                return self._pick("interpolated", target, f0 + w * (f1 - f0), x0)
+        raise AssertionError("unreachable: target lies after the oldest reference")
+
+    def _pick(self, kind: str, t_echo: float, force: float, extra: Any) -> Reference:
+        self.counts[kind] += 1
+        return Reference(t_echo, float(force), extra, kind)
 
 
 class Actuation:

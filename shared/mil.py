@@ -117,10 +117,10 @@ def run(
                 F_N, fext = sub.step(e.t, e.x_pred, e.horizon_sub)
                 down.send(arrival, (e.t, F_N, sub.position(), fext))
             for arrival, (t_echo, F_N, xn, fext) in down.receive_timed(tk):
-                refs.add(t_echo, arrival, (F_N, xn, fext))
-            chosen = refs.select(tk)
+                refs.add(t_echo, arrival, F_N, (xn, fext))
+            chosen = refs.at(tk)
             if chosen is not None:
-                ref_t, _, (force_ref, x_N, F_ext) = chosen
+                ref_t, force_ref, (x_N, F_ext) = chosen.t_echo, chosen.force, chosen.extra
             newest = refs.newest
             age = tk - ref_t  # on the rig clock: state time minus the echoed time
             estimation.update_latency(age)

@@ -3,12 +3,12 @@
 Case I runs distributed on loopback as two launchers of one deployment: the rig host's launcher
 is the Zenoh router with rig, sensing, estimation, actuation and logger as its clients; the
 model host's substructure (and its launcher) reach the router only through a
-:class:`rthm.delayproxy.DelayProxy` in this process. Four runs of 34 s with 0, 10 and 25 ms
-each way (25 ms twice: adaptive and fixed horizon) and one of 21 s whose delay is stepped
-0 → 10 → 25 ms at run time. Checked: the force reference's round trip grows by twice the
-injected delay, the substructure's horizon settles at ``horizon + age``, and at 25 ms the
-adaptive horizon against the fixed one (recorded as an expected failure when it does not win:
-see that test). The figures are printed (``pytest -s``) and written to
+:class:`rthm.delayproxy.DelayProxy` in this process. Six runs of 34 s with 0, 10 and 25 ms
+each way (25 ms four times: adaptive and fixed horizon, twice), the step at ``STEP_AT``, and
+one of 21 s whose delay is stepped 0 → 10 → 25 ms at run time. Checked: the force
+reference's round trip grows by twice the injected delay, the substructure's horizon settles
+at ``horizon + age``, and at 25 ms the adaptive horizon against the one fixed at its
+zero-injection value. The figures are printed (``pytest -s``) and written to
 ``delay_injection.json`` in the test's temporary directory.
 """
 
@@ -40,6 +40,11 @@ STARTUP = 12.0  # s the services get before rig time 0
 DELAYS = (0.0, 0.010, 0.025)  # s each way
 STEP = 7.0  # s per delay in the run whose delay is stepped at run time
 RUN_SCATTER = 0.005  # s: round-trip difference allowed between separate runs (see the test)
+# s: Case I's 3 N step comes at this rig time, not at t = 0 as in (13.1)-(13.2). A step at the
+# first sample cannot be brought forward by any horizon (the numerical model cannot act before
+# the test starts), so its effect on the rig would lag by the whole loop delay whatever the
+# horizon; a step after the start is what shows latency compensation.
+STEP_AT = 2.0
 
 
 def free_port() -> int:
@@ -124,10 +129,11 @@ def rig_epoch(out_rig: Path, stop: threading.Event) -> float | None:
     return None
 
 
-def run_case(tmp: Path, tag: str, delay: float, *, fixed: bool = False,
+def run_case(tmp: Path, tag: str, delay: float, *, fixed: float | None = None,
              duration: float = DURATION, schedule: tuple[tuple[float, float], ...] = ()) -> Run:
     """One Case I run through a proxy adding ``delay`` each way; ``schedule`` changes the
-    delay at the given rig times: ((t, delay), ...)."""
+    delay at the given rig times: ((t, delay), ...); ``fixed``: the horizon fixed at
+    ``predictor.horizon`` + this latency instead of adapting."""
     router = free_port()
     out_rig, out_model = tmp / f"{tag}_rig", tmp / f"{tag}_model"
     t0 = time.monotonic()
@@ -147,8 +153,10 @@ def run_case(tmp: Path, tag: str, delay: float, *, fixed: bool = False,
                                hub=f"tcp/127.0.0.1:{router}",
                                model_connect=f"tcp/127.0.0.1:{proxy.port}")
         common = ["--case", "hybrid_case1", "--duration", str(duration), "--startup",
-                  str(STARTUP), "--no-report"]
-        sets = ["--service-set", "estimation.fixed_horizon=true"] if fixed else []
+                  str(STARTUP), "--no-report", "--set", f"load.t0={STEP_AT!r}"]
+        if fixed is not None:
+            common += ["--set", f"predictor.fixed_latency={fixed!r}"]
+        sets = ["--service-set", "estimation.fixed_horizon=true"] if fixed is not None else []
         rig = subprocess.Popen([*RTHM, "launch", str(dep), "--host", "rig", "--out",
                                 str(out_rig), *common, *sets],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -176,7 +184,7 @@ def run_case(tmp: Path, tag: str, delay: float, *, fixed: bool = False,
     table = np.genfromtxt(out_rig / "timeseries.csv", delimiter=",", names=True)
     series = {k: np.asarray(table[k], dtype=float)
               for k in ("t", "latency", "age", "horizon", "horizon_sub", "x_P")}
-    return Run(delay, fixed, kpis, series, time.monotonic() - t0, bytes_moved, late)
+    return Run(delay, fixed is not None, kpis, series, time.monotonic() - t0, bytes_moved, late)
 
 
 def step_medians(run: Run) -> list[float]:
@@ -190,7 +198,12 @@ def step_medians(run: Run) -> list[float]:
 def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Run]:
     tmp = tmp_path_factory.mktemp("delay_injection")
     results = {f"{d:g}": run_case(tmp, f"d{round(d * 1e3)}", d) for d in DELAYS}
-    results["0.025_fixed"] = run_case(tmp, "d25_fixed", 0.025, fixed=True)
+    # fixed at its zero-injection value: the age the run without added delay measured
+    zero_age = results["0"].kpis["latency"]["age_median"]
+    results["0.025_fixed"] = run_case(tmp, "d25_fixed", 0.025, fixed=zero_age)
+    # a second adaptive/fixed pair: single wall-clock runs scatter by ~20 % in x_P NRMSE
+    results["0.025_b"] = run_case(tmp, "d25_b", 0.025)
+    results["0.025_fixed_b"] = run_case(tmp, "d25_fixed_b", 0.025, fixed=zero_age)
     results["steps"] = run_case(tmp, "steps", 0.0, duration=STEP * len(DELAYS),
                                 schedule=tuple((i * STEP, d) for i, d in enumerate(DELAYS)))
     base = results["0"].kpis["latency"]["median"]
@@ -260,23 +273,25 @@ def test_substructure_horizon_settles_at_horizon_plus_age(runs: dict[str, Run],
     assert offset[-1] == pytest.approx(age, abs=0.0045)  # final value, within one frame
 
 
-def test_fixed_horizon_ignores_the_latency(runs: dict[str, Run]) -> None:
+def test_fixed_horizon_stays_at_its_zero_injection_value(runs: dict[str, Run]) -> None:
     s = runs["0.025_fixed"].series
-    assert np.allclose(s["horizon_sub"], s["horizon"])
+    zero_age = runs["0"].kpis["latency"]["age_median"]
+    assert zero_age > 0
+    assert np.allclose(s["horizon_sub"], s["horizon"] + zero_age)
+    assert np.allclose(s["horizon_sub"][-1], runs["0"].series["horizon_sub"][-1], atol=1e-3)
     assert np.median(s["age"]) >= 2 * 0.025  # the delay was there; only the horizon ignored it
 
 
 def test_adaptive_horizon_tracks_the_baseline_better_than_a_fixed_one(
         runs: dict[str, Run]) -> None:
-    adaptive = runs["0.025"].kpis["x_P_nrmse"]
-    fixed = runs["0.025_fixed"].kpis["x_P_nrmse"]
-    assert np.isfinite(adaptive) and np.isfinite(fixed)
-    if not adaptive < fixed:
-        # Recorded, not failed: in Case I the horizon's effect on x_P is about 1 % (MIL,
-        # 25 ms each way, 40 s: 0.0303 adaptive vs 0.0306 fixed) while single wall-clock runs
-        # scatter by tens of percent, and the 5x larger noise gain of the cubic predictor at
-        # h_sub = 106 ms offsets most of the timing gain.
-        pytest.xfail(f"x_P NRMSE adaptive {adaptive:.4f} >= fixed {fixed:.4f} at 25 ms each way")
+    """At 25 ms each way, two pairs of runs: the mean x_P NRMSE against the numerical baseline
+    is lower with the adaptive horizon (horizon + measured age, 106 ms) than with the horizon
+    fixed at its zero-injection value (horizon + the 0 ms run's age, 66 ms). MIL of the same
+    runs (deterministic): 0.0160 adaptive, 0.0202 fixed, 0.0160 with no added delay."""
+    adaptive = [runs[k].kpis["x_P_nrmse"] for k in ("0.025", "0.025_b")]
+    fixed = [runs[k].kpis["x_P_nrmse"] for k in ("0.025_fixed", "0.025_fixed_b")]
+    assert np.all(np.isfinite(adaptive + fixed))
+    assert np.mean(adaptive) < np.mean(fixed), (adaptive, fixed)
 
 
 def test_deployment_files_route_the_model_host_through_its_connect_endpoint(
