@@ -39,7 +39,7 @@ DURATION = 34.0  # s of rig time per run
 STARTUP = 12.0  # s the services get before rig time 0
 DELAYS = (0.0, 0.010, 0.025)  # s each way
 STEP = 7.0  # s per delay in the run whose delay is stepped at run time
-RUN_SCATTER = 0.005  # s: round-trip difference allowed between separate runs (see the test)
+RUN_SCATTER = 0.001  # s: round-trip difference allowed between separate runs
 # s: Case I's 3 N step comes at this rig time, not at t = 0 as in (13.1)-(13.2). A step at the
 # first sample cannot be brought forward by any horizon (the numerical model cannot act before
 # the test starts), so its effect on the rig would lag by the whole loop delay whatever the
@@ -245,10 +245,9 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Run]:
 
 @pytest.mark.parametrize("delay", DELAYS[1:])
 def test_round_trip_grows_by_twice_the_injected_delay(runs: dict[str, Run], delay: float) -> None:
-    """Within one run (delay stepped at run time), to 1 ms; across separate runs, to
-    ``RUN_SCATTER``: the software part of the round trip (≈ 3–9 ms here) differs from run to run
-    by more than 1 ms on a 2-core host with eight processes, while staying within ±0.5 ms
-    during a run."""
+    """Within one run (delay stepped at run time) and across separate runs, to 1 ms. (Before
+    the sensing waited for the frame of its grid instant, samples taken one 4 ms frame early
+    added 4 ms steps to the round trip, and separate runs differed by 3–9 ms.)"""
     steps = step_medians(runs["steps"])
     assert steps[DELAYS.index(delay)] - steps[0] == pytest.approx(2 * delay, abs=1e-3)
     base = runs["0"].kpis["latency"]["median"]
