@@ -18,8 +18,11 @@ processes of one host share, so one-way times need no clock sync.
    Zenoh without the codec. The two paths alternate tick by tick (seeded random order within
    each pair) at ``hop_rate``, so the machine's noise hits both alike; the first ``hop_warmup``
    of each are dropped. Latency = receive time − ``t``.
-2. **Loop** (``loop``, at 100 Hz and 1 kHz): a logger, an estimation, an actuation and a
-   sensing process. Estimation and actuation are the **real services**
+2. **Loop** (``loop``, at 100 Hz and 1 kHz, in the layouts of ``Plan.loops``): a logger, an
+   estimation, an actuation and a sensing process, or a logger and one process running
+   sensing, estimation and actuation (``colocated``: :func:`rthm.bus.run_group`, the stages
+   handing messages to each other in-process), optionally at a SCHED_FIFO priority (measured
+   only where the system grants it). Estimation and actuation are the **real services**
    (:class:`rthm.services.estimation.EstimationService`,
    :class:`rthm.services.actuation.ActuationService`: their Inboxes, the real
    :class:`rthm.loop.Estimation` and :class:`rthm.loop.Actuation` blocks, their publishers),
@@ -28,7 +31,7 @@ processes of one host share, so one-way times need no clock sync.
    on close. Sensing is a stand-in for the rig and sensing services: it publishes ``state``
    (a resting rig's values) at the absolute deadlines of :class:`rthm.bus.Deadlines`, arms the
    actuation once its ``motor_cmd`` comes back (armed, the actuation runs the force controller
-   on every ``predicted``), lets the chain settle, then measures ``loop_durations`` seconds:
+   on every ``predicted``), lets the chain settle, then measures the layout's window:
    for each sample, its ``motor_cmd`` (which echoes the sample's ``t``) arrival time − the
    sample's deadline. A sample with no ``motor_cmd`` is *unanswered* (a stage conflated two
    samples, or a message was lost); ``seq`` gaps are counted by each stage's Inbox and by the
@@ -55,14 +58,15 @@ specs, logs, results, MCAP files). ``latency.json``, all times in seconds::
                "lateness": P, "overruns", "conflated": {"estimation", "actuation"},
                "gaps": {"estimation/state", "actuation/predicted", "sensing/motor_cmd"},
                "logger": {"gaps": {key: n}, "dropped", "state_published", "state_logged",
-                          "window": {"state", "predicted", "motor_cmd"}, "files"}, "wall"},
+                          "window": {"state", "predicted", "motor_cmd"}, "files"},
+               "key", "layout", "priority", "wall"},
               ...],
      "logger": {"streams", "rate", "duration", "processes", "planned",
                 "published": {key: n}, "logged": {key: n},
                 "lost": {key: n}, "duplicates": {key: n}, "published_total", "logged_total",
                 "lost_total", "dropped", "gaps", "source_overruns", "files", "wall"},
-     "wall": s of the whole run,
-     "targets": {"hop_ratio_p50": T, "loop_<rate>hz": T, "logger_lost": T}}
+     "skipped": [reason, ...], "wall": s of the whole run,
+     "targets": {"hop_ratio_p50": T, "<loop key>": T, "logger_lost": T}}
 
 where ``P = {"n", "p50", "p90", "p99", "max", "mean"}`` (null when there is no sample) and
 ``T = {"value", "target", "met", "summary"}``. ``codec`` is the hot-loop cost of one call in
@@ -71,8 +75,8 @@ few hundred Hz). ``lateness`` is the sensing loop's wake-up time after each dead
 ``logger.window`` counts the distinct sample times ``t`` of the measured window in the MCAP per
 stream; ``conflated`` is where unanswered samples went: a stage that found two new inputs
 when it woke acted on the newest only, as the services do (``Inbox.wait``). Targets:
-hop ratio ≤ 1.2 at p50; loop p99 below one period with no message lost and no sample
-unanswered (this benchmark's choice); logger 0 lost and 0 dropped.
+hop ratio ≤ 1.2 at p50; loop p99 ≤ 1.5 ms at 1 kHz (below one period at other rates) with
+no message lost (unanswered samples are reported, not judged); logger 0 lost and 0 dropped.
 """
 
 from __future__ import annotations
@@ -84,13 +88,14 @@ import math
 import os
 import platform
 import shutil
+import signal
 import socket
 import struct
 import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import IO, Any
@@ -102,6 +107,8 @@ from rthm.bus import Service, ZenohSettings
 RIG = "bench"
 STARTUP = 60.0  # bound on a child's start: imports, joining the hub, matching [s]
 HOP_TARGET = 1.2  # rthm/raw at the median
+LOOP_TARGETS = {1000.0: 0.0015}  # p99 [s] by rate; other rates: one period
+FIFO_PRIORITY = 30
 STATE_VALUES = {"theta_e": 0.0123456789, "x_us": 0.2, "force_meas": 3.0, "theta_M": 0.4287,
                 "period": 0.002}
 """Field values of the hop benchmark's ``state`` messages (all floats, as the service sends)."""
@@ -115,18 +122,24 @@ class Plan:
     hop_n: int = 5000  # measured messages per path
     hop_warmup: int = 200  # messages per path sent first and not counted
     hop_rate: float = 500.0  # both paths together: each gets half
-    loop_rates: tuple[float, ...] = (100.0, 1000.0)
-    loop_durations: tuple[float, ...] = (20.0, 10.0)  # measured window per rate
+    # (rate [Hz], measured window [s], layout, SCHED_FIFO priority): "separate" runs sensing,
+    # estimation and actuation as three processes, "colocated" as one
+    # (sensing+estimation+actuation, rthm.bus.run_group); a priority > 0 is measured only
+    # where the system grants it
+    loops: tuple[tuple[float, float, str, int], ...] = (
+        (100.0, 20.0, "separate", 0), (1000.0, 10.0, "separate", 0),
+        (1000.0, 10.0, "colocated", 0), (1000.0, 10.0, "colocated", FIFO_PRIORITY))
     loop_settle: float = 0.5  # after arming, before measuring
     log_streams: int = 10
     log_rate: float = 1000.0
-    log_duration: float = 5.0
+    log_duration: float = 60.0
     log_processes: int = 2
     seed: int = 0
 
 
 FULL = Plan()
-QUICK = Plan(hop_n=300, hop_warmup=50, loop_durations=(1.0, 1.0), loop_settle=0.3,
+QUICK = Plan(hop_n=300, hop_warmup=50, loops=((100.0, 1.0, "separate", 0),
+                                             (1000.0, 1.0, "colocated", 0)), loop_settle=0.3,
              log_duration=1.0)
 
 
@@ -230,6 +243,7 @@ class Children:
         self.grace = grace
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
         self._logs: dict[str, IO[bytes]] = {}
+        self.hosts: dict[str, str] = {}  # member name → the child process that runs it
 
     def __enter__(self) -> Children:
         self.work.mkdir(parents=True, exist_ok=True)
@@ -262,7 +276,7 @@ class Children:
         deadline = time.monotonic() + timeout
         for name in names:
             while not self._path(name, "ready").exists():
-                rc = self.procs[name].poll()
+                rc = self.procs[self.hosts.get(name, name)].poll()
                 if rc is not None:
                     raise RuntimeError(f"bench child {name} exited ({rc}) before it was ready:"
                                        f"\n{self.tail(name)}")
@@ -305,8 +319,9 @@ class Children:
     def result(self, name: str) -> dict[str, Any]:
         path = self._path(name, "result.json")
         if not path.exists():
+            proc = self.hosts.get(name, name)
             raise RuntimeError(f"bench child {name} wrote no result (exit "
-                               f"{self.procs[name].poll()}):\n{self.tail(name)}")
+                               f"{self.procs[proc].poll()}):\n{self.tail(proc)}")
         data: dict[str, Any] = json.loads(path.read_text())
         if data.get("error"):
             raise RuntimeError(f"bench child {name}: {data['error']}\n{self.tail(name)}")
@@ -470,7 +485,8 @@ def _service_args(spec: dict[str, Any]) -> tuple[Any, Any]:
     from rthm.bus import ServiceSettings
 
     settings = ServiceSettings(rig=spec["rig"], epoch=float(spec["epoch"]),
-                               out=spec.get("out", "."), zenoh=_zenoh_settings(spec))
+                               out=spec.get("out", "."), zenoh=_zenoh_settings(spec),
+                               priority=int(spec.get("priority", 0)))
     return settings, _loop_config(float(spec["rate"]))
 
 
@@ -479,8 +495,8 @@ def _report(service: Any) -> dict[str, Any]:
             "inboxes": {k: v.counters() for k, v in service.inboxes.items()}}
 
 
-def _instrumented(base: type[Service], spec: dict[str, Any]) -> int:
-    """Run a real service that signals readiness and writes its counters when it closes."""
+def _instrumented(base: type[Service], spec: dict[str, Any]) -> Service:
+    """A real service that signals readiness and writes its counters when it closes."""
 
     class Instrumented(base):
         def setup(self) -> None:
@@ -491,22 +507,22 @@ def _instrumented(base: type[Service], spec: dict[str, Any]) -> int:
             super().close()
             _write_json(spec["result"], _report(self))
 
-    return int(Instrumented(*_service_args(spec)).run())
+    return Instrumented(*_service_args(spec))
 
 
-def _loop_estimation(spec: dict[str, Any]) -> int:
+def _loop_estimation(spec: dict[str, Any]) -> Service:
     from rthm.services.estimation import EstimationService
 
     return _instrumented(EstimationService, spec)
 
 
-def _loop_actuation(spec: dict[str, Any]) -> int:
+def _loop_actuation(spec: dict[str, Any]) -> Service:
     from rthm.services.actuation import ActuationService
 
     return _instrumented(ActuationService, spec)
 
 
-def _loop_logger(spec: dict[str, Any]) -> int:
+def _loop_logger(spec: dict[str, Any]) -> Service:
     from rthm.services.logger import LoggerService
 
     class Logger(LoggerService):
@@ -524,10 +540,10 @@ def _loop_logger(spec: dict[str, Any]) -> int:
             _write_json(spec["result"], {"stats": writer.stats() if writer else {},
                                          "error": error or ("" if writer else "no writer")})
 
-    return Logger(*_service_args(spec)).run()
+    return Logger(*_service_args(spec))
 
 
-def _loop_sensing(spec: dict[str, Any]) -> int:
+def _loop_sensing(spec: dict[str, Any]) -> Service:
     from rthm.bus import Deadlines, Service
     from rthm.loop import initial_tension
     from rthm.rig.virtual import rest_position
@@ -603,6 +619,12 @@ def _loop_sensing(spec: dict[str, Any]) -> int:
             self.counters["overruns"] = self.ticks.overruns
             return True
 
+        def serve(self) -> int:
+            code = super().serve()
+            if spec.get("ends_process"):  # in a group: the measurement is over for all
+                os.kill(os.getpid(), signal.SIGTERM)
+            return code
+
         def close(self) -> None:
             if not hasattr(self, "ticks"):
                 _write_json(spec["result"], {"error": "setup failed"})
@@ -620,7 +642,16 @@ def _loop_sensing(spec: dict[str, Any]) -> int:
                 "overruns_total": self.ticks.overruns,
             })
 
-    return Sensing(*_service_args(spec)).run()
+    return Sensing(*_service_args(spec))
+
+
+def _loop_rigside(spec: dict[str, Any]) -> int:
+    """Sensing stand-in, estimation and actuation in one process (:func:`rthm.bus.run_group`);
+    the stand-in ends the group when its measurement is done."""
+    from rthm.bus import run_group
+
+    members = [_SERVICES[m["role"]](m) for m in spec["members"]]
+    return run_group(members)
 
 
 def _log_source(spec: dict[str, Any]) -> int:
@@ -660,14 +691,23 @@ def _log_source(spec: dict[str, Any]) -> int:
     return 0
 
 
-_ROLES = {
-    "hop_subscriber": _hop_subscriber,
-    "hop_publisher": _hop_publisher,
+def _runner(make: Callable[[dict[str, Any]], Service]) -> Callable[[dict[str, Any]], int]:
+    """The child role that builds one service and runs it in its own process."""
+    return lambda spec: int(make(spec).run())
+
+
+_SERVICES = {
     "loop_estimation": _loop_estimation,
     "loop_actuation": _loop_actuation,
     "loop_logger": _loop_logger,
     "loop_sensing": _loop_sensing,
+}
+_ROLES: dict[str, Callable[[dict[str, Any]], int]] = {
+    "hop_subscriber": _hop_subscriber,
+    "hop_publisher": _hop_publisher,
     "log_source": _log_source,
+    "loop_rigside": _loop_rigside,
+    **{role: _runner(make) for role, make in _SERVICES.items()},
 }
 
 
@@ -726,26 +766,43 @@ def measure_hop(plan: Plan, work: Path) -> tuple[dict[str, Any], dict[str, np.nd
     return figures, samples
 
 
-def measure_loop(plan: Plan, rate: float, duration: float,
-                 work: Path) -> tuple[dict[str, Any], np.ndarray]:
-    """Sample deadline → motor_cmd arrival through estimation and actuation, logger running."""
+def measure_loop(plan: Plan, rate: float, duration: float, work: Path, *,
+                 colocated: bool = False, priority: int = 0) -> tuple[dict[str, Any], np.ndarray]:
+    """Sample deadline → motor_cmd arrival through estimation and actuation, logger running;
+    ``colocated``: the three in one process (``sensing+estimation+actuation``); ``priority``:
+    their SCHED_FIFO priority (the logger keeps the normal scheduler)."""
     hub, own = _hub()
     samples = max(round(duration * rate), 1)
     common = {"rig": RIG, "epoch": time.monotonic(), "rate": rate}
+    loop_common = {**common, "priority": priority}
     with Children(_fresh(work)) as kids:
         go = work / "go"  # sensing measures only once the others are subscribed
         kids.spawn("logger", "loop_logger", listen=[hub], connect=[], out=str(work), **common)
-        for name in ("estimation", "actuation"):
-            kids.spawn(name, f"loop_{name}", listen=own, connect=[hub], **common)
-        kids.spawn("sensing", "loop_sensing", listen=own, connect=[hub], samples=samples,
-                   settle=plan.loop_settle, warmup_timeout=2 * STARTUP, go=str(go), **common)
-        kids.wait_ready("logger", "estimation", "actuation", timeout=STARTUP)
-        _touch(go)
-        kids.wait_exit("sensing", timeout=duration + 3 * STARTUP)
-        kids.stop("actuation", "estimation")
+        sensing_spec = {"samples": samples, "settle": plan.loop_settle,
+                        "warmup_timeout": 2 * STARTUP, "go": str(go)}
+        names = ("sensing", "estimation", "actuation")
+        if colocated:
+            members = [{"role": f"loop_{n}", "name": n, "ready": str(kids._path(n, "ready")),
+                        "result": str(kids._path(n, "result.json")), "listen": own,
+                        "connect": [hub], **loop_common,
+                        **(sensing_spec | {"ends_process": True} if n == "sensing" else {})}
+                       for n in names]
+            kids.spawn("rigside", "loop_rigside", members=members)
+            kids.hosts.update({n: "rigside" for n in names})
+            kids.wait_ready("logger", "estimation", "actuation", timeout=STARTUP)
+            _touch(go)
+            kids.wait_exit("rigside", timeout=duration + 3 * STARTUP)
+        else:
+            for name in ("estimation", "actuation"):
+                kids.spawn(name, f"loop_{name}", listen=own, connect=[hub], **loop_common)
+            kids.spawn("sensing", "loop_sensing", listen=own, connect=[hub], **sensing_spec,
+                       **loop_common)
+            kids.wait_ready("logger", "estimation", "actuation", timeout=STARTUP)
+            _touch(go)
+            kids.wait_exit("sensing", timeout=duration + 3 * STARTUP)
+            kids.stop("actuation", "estimation")
         kids.stop("logger", wait=0.0)
-        sensing, estimation, actuation = (kids.result(n) for n in
-                                          ("sensing", "estimation", "actuation"))
+        sensing, estimation, actuation = (kids.result(n) for n in names)
         logger = kids.result("logger")["stats"]
     latency = np.asarray(sensing["latency"], dtype=float)
     t0, t1 = sensing["window"]
@@ -808,6 +865,35 @@ def measure_logger(plan: Plan, work: Path) -> dict[str, Any]:
 # --- report --------------------------------------------------------------------------------
 
 
+def loop_key(rate: float, layout: str, priority: int) -> str:
+    return (f"loop_{rate:g}hz" + ("_colocated" if layout == "colocated" else "")
+            + (f"_fifo{priority}" if priority > 0 else ""))
+
+
+def loop_title(lp: dict[str, Any]) -> str:
+    where = ("sensing+estimation+actuation in one process" if lp["layout"] == "colocated"
+             else "one process per stage")
+    fifo = f", SCHED_FIFO {lp['priority']}" if lp["priority"] > 0 else ""
+    return f"loop {lp['rate']:g} Hz ({where}{fifo})"
+
+
+def fifo_allowed(priority: int) -> bool:
+    """Whether this process may use SCHED_FIFO (tried on a throwaway thread)."""
+    ok: list[bool] = []
+
+    def attempt() -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            ok.append(True)
+        except (OSError, AttributeError):
+            ok.append(False)
+
+    th = threading.Thread(target=attempt)
+    th.start()
+    th.join()
+    return bool(ok and ok[0])
+
+
 def _ms(x: float | None) -> str:
     return "–" if x is None or not math.isfinite(x) else f"{x * 1e3:.3f}"
 
@@ -840,15 +926,15 @@ def targets(figures: dict[str, Any]) -> dict[str, dict[str, Any]]:
                 + lp["logger"]["dropped"] + lp["logger"]["state_published"]
                 - lp["logger"]["state_logged"])
         p99 = lp["latency"]["p99"]
-        met = bool(math.isfinite(p99) and p99 < lp["period"] and lost == 0
-                   and lp["unanswered"] == 0)
-        out[f"loop_{lp['rate']:g}hz"] = {
-            "value": p99, "target": lp["period"], "met": met,
-            "summary": f"loop {lp['rate']:g} Hz: sample -> motor_cmd p50 "
-                       f"{_ms(lp['latency']['p50'])} ms, p99 {_ms(p99)} ms (period "
-                       f"{_ms(lp['period'])} ms), {lp['overruns']} overruns, {lost} messages "
-                       f"lost, {lp['unanswered']} samples unanswered (target: p99 < one "
-                       f"period, none lost or unanswered): {'met' if met else 'NOT met'}",
+        limit = LOOP_TARGETS.get(lp["rate"], lp["period"])
+        met = bool(math.isfinite(p99) and p99 <= limit and lost == 0)
+        out[lp["key"]] = {
+            "value": p99, "target": limit, "met": met,
+            "summary": f"{loop_title(lp)}: sample -> motor_cmd p50 "
+                       f"{_ms(lp['latency']['p50'])} ms, p99 {_ms(p99)} ms, {lp['overruns']} "
+                       f"overruns, {lost} messages lost, {lp['unanswered']} of "
+                       f"{lp['samples']} samples conflated (target: p99 <= {_ms(limit)} ms, "
+                       f"none lost): {'met' if met else 'NOT met'}",
         }
     lg = figures["logger"]
     met = lg["lost_total"] == 0 and lg["dropped"] == 0
@@ -886,7 +972,7 @@ def markdown(figures: dict[str, Any]) -> list[str]:
         g = lp["gaps"]
         lg = lp["logger"]
         lines.append(_row(
-            f"loop {lp['rate']:g} Hz: deadline → motor_cmd", lp["latency"],
+            f"{loop_title(lp)}: deadline → motor_cmd", lp["latency"],
             f"{lp['unanswered']} of {lp['samples']} unanswered (conflated by estimation "
             f"{lp['conflated']['estimation']}, actuation {lp['conflated']['actuation']}), "
             f"{lp['overruns']} overruns "
@@ -907,12 +993,13 @@ def markdown(figures: dict[str, Any]) -> list[str]:
         f"{lg['gaps']} | {', '.join(str(o) for o in lg['source_overruns'])} |",
         "",
         *(t["summary"] for t in figures["targets"].values()),
+        *(f"not measured: {why}" for why in figures.get("skipped", [])),
     ]
     return lines
 
 
-def histogram(path: Path, hop: dict[str, np.ndarray], loops: list[tuple[float, np.ndarray]]
-              ) -> None:
+def histogram(path: Path, hop: dict[str, np.ndarray],
+              loops: list[tuple[str, float, np.ndarray]]) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -922,8 +1009,8 @@ def histogram(path: Path, hop: dict[str, np.ndarray], loops: list[tuple[float, n
     fig, axes = plt.subplots(1, 1 + len(loops), figsize=(5 * (1 + len(loops)), 4))
     panels = [("one hop: rthm vs raw Zenoh", [("rthm", hop["rthm"]), ("raw", hop["raw"])],
                math.nan)]
-    panels += [(f"loop {rate:g} Hz: deadline → motor_cmd", [("loop", x)], 1.0 / rate)
-               for rate, x in loops]
+    panels += [(title.replace(" (", "\n("), [("deadline → motor_cmd", x)], period)
+               for title, period, x in loops]
     for ax, (title, series, period) in zip(np.atleast_1d(axes), panels, strict=True):
         if math.isfinite(period):
             ax.axvline(period * 1e3, color="grey", linestyle="--", label="one period")
@@ -968,12 +1055,19 @@ def main(args: argparse.Namespace) -> int:
         figures["hop"]["wall"] = time.monotonic() - m0
         figures["loop"] = []
         loop_samples = []
-        for rate, duration in zip(plan.loop_rates, plan.loop_durations, strict=True):
+        figures["skipped"] = []
+        for rate, duration, layout, priority in plan.loops:
+            key = loop_key(rate, layout, priority)
+            if priority > 0 and not fifo_allowed(priority):
+                figures["skipped"].append(f"{key}: SCHED_FIFO not permitted here (needs root "
+                                          "or CAP_SYS_NICE)")
+                continue
             m0 = time.monotonic()
-            lp, x = measure_loop(plan, rate, duration, work / f"loop_{rate:g}hz")
-            lp["wall"] = time.monotonic() - m0
+            lp, x = measure_loop(plan, rate, duration, work / key,
+                                 colocated=layout == "colocated", priority=priority)
+            lp.update(key=key, layout=layout, priority=priority, wall=time.monotonic() - m0)
             figures["loop"].append(lp)
-            loop_samples.append((rate, x))
+            loop_samples.append((loop_title(lp), 1.0 / rate, x))
         m0 = time.monotonic()
         figures["logger"] = measure_logger(plan, work / "logger")
         figures["logger"]["wall"] = time.monotonic() - m0

@@ -18,7 +18,7 @@ import sys
 import threading
 import time
 import tomllib
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
@@ -79,6 +79,9 @@ class ServiceSettings:
     stream_period: float = 0.004  # virtual rig: raw frame period [s]
     actuator_delay: float = -1.0  # estimation: h_act [s]; < 0 takes predictor.horizon
     fixed_horizon: bool = False  # estimation: predictor.fixed_latency, not the measured one
+    # SCHED_FIFO priority of the process (1-99; 0: the normal scheduler). Threads started
+    # after it, Zenoh's among them, inherit it. Needs root or CAP_SYS_NICE (LimitRTPRIO).
+    priority: int = 0
     zenoh: ZenohSettings = field(default_factory=ZenohSettings)
 
 
@@ -91,8 +94,15 @@ def settings_from_dict(data: dict[str, Any]) -> ServiceSettings:
     service = dict(data.get("service", {}))
     z = dict(data.get("zenoh", {}))
     known = {f for f in ServiceSettings.__dataclass_fields__ if f != "zenoh"}
-    for key in service:
+    for key, value in service.items():
         _check(key in known, f"unknown key service.{key}")
+        default = ServiceSettings.__dataclass_fields__[key].default
+        kind = type(default)
+        ok = (isinstance(value, bool) if kind is bool
+              else isinstance(value, int | float) and not isinstance(value, bool)
+              if kind is float
+              else isinstance(value, kind) and not isinstance(value, bool))
+        _check(ok, f"service.{key} must be {kind.__name__} (got {value!r})")
     zknown = set(ZenohSettings.__dataclass_fields__)
     for key in z:
         _check(key in zknown, f"unknown key zenoh.{key}")
@@ -112,6 +122,8 @@ def settings_from_dict(data: dict[str, Any]) -> ServiceSettings:
     _check(s.staleness > 0, f"service.staleness must be > 0 s (got {s.staleness})")
     _check(s.stop_timeout > 0, f"service.stop_timeout must be > 0 s (got {s.stop_timeout})")
     _check(s.stream_period > 0, f"service.stream_period must be > 0 s (got {s.stream_period})")
+    _check(0 <= s.priority <= 99,
+           f"service.priority must be an integer 0-99 (got {s.priority!r})")
     return s
 
 
@@ -143,6 +155,24 @@ class RigClock:
             time.sleep(delay)
 
 
+class LocalBus:
+    """In-process delivery between the services of one group (:func:`run_group`): a
+    publisher hands its payload to the other members' Inboxes in its own thread, before the
+    Zenoh put, so a stage wakes the next with no network hop and no Zenoh thread between."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._inboxes: dict[str, tuple[messages.Inbox, ...]] = {}
+
+    def register(self, stream: str, inbox: messages.Inbox) -> None:
+        with self._lock:
+            self._inboxes[stream] = (*self._inboxes.get(stream, ()), inbox)
+
+    def deliver(self, stream: str, payload: bytes) -> None:
+        for inbox in self._inboxes.get(stream, ()):
+            inbox.put(payload)
+
+
 class Service:
     """Base of every service: session, liveliness token, status queryable, control stream.
 
@@ -163,6 +193,7 @@ class Service:
         self.counters: dict[str, int] = {"loops": 0, "overruns": 0, "published": 0}
         self.state: str = "configured"
         self.session: Any = None
+        self.local: LocalBus | None = None  # set when the service runs in a group
         self.control = messages.Inbox("control")
         self._control_version = 0
         self.started_at = time.monotonic()
@@ -174,9 +205,16 @@ class Service:
     def subscribe(self, stream: str, *, history: int = 0) -> messages.Inbox:
         inbox = messages.Inbox(stream, history=history)
         self.inboxes[stream] = inbox
+        origin = None
+        if self.local is not None:
+            # in a group: the members' messages come straight from the publishing thread,
+            # everyone else's through Zenoh
+            self.local.register(stream, inbox)
+            origin = zenoh.Locality.REMOTE
         self._subs.append(
             self.session.declare_subscriber(
-                self.key(stream), lambda sample: inbox.put(sample.payload.to_bytes())
+                self.key(stream), lambda sample: inbox.put(sample.payload.to_bytes()),
+                allowed_origin=origin,
             )
         )
         return inbox
@@ -192,6 +230,8 @@ class Service:
     def publish(self, stream: str, t: float, **values: Any) -> None:
         payload = messages.encode(stream, seq=self.seq[stream], t=t, **values)
         self.seq[stream] += 1
+        if self.local is not None:
+            self.local.deliver(stream, payload)  # the group's next stage first
         self.publishers[stream].put(payload)
         self.counters["published"] += 1
 
@@ -240,56 +280,144 @@ class Service:
 
     def run(self) -> int:
         """Open the session, serve until stopped, shut down safely. Returns the exit code."""
-        self._subs: list[Any] = []
         install_signal_handlers(self.stop)
-        try:
-            session = zenoh.open(self.settings.zenoh.zenoh_config())
-        except Exception as exc:
-            endpoints = ", ".join(self.settings.zenoh.connect) or "(none)"
-            print(f"rthm {self.name}: cannot join Zenoh at {endpoints}: {exc}", file=sys.stderr)
+        if not set_priority(self.name, self.settings.priority):
+            return 2
+        session = open_session(self.name, self.settings.zenoh)
+        if session is None:
             return 3
         with session:
-            self.session = session
-            token = session.liveliness().declare_token(
-                f"rthm/{self.settings.rig}/{messages.HEALTH_PREFIX}/{self.name}"
+            self.attach(session)
+            code = self.serve()
+            return self.detach(code)
+
+    def attach(self, session: Any) -> None:
+        """Join ``session``: liveliness token, status queryable, control subscription."""
+        self._subs: list[Any] = []
+        self.session = session
+        self._token = session.liveliness().declare_token(
+            f"rthm/{self.settings.rig}/{messages.HEALTH_PREFIX}/{self.name}"
+        )
+        self._status_key = f"rthm/{self.settings.rig}/{messages.STATUS_PREFIX}/{self.name}"
+        self._queryable = session.declare_queryable(self._status_key, self._on_query)
+        self._subs.append(
+            session.declare_subscriber(
+                self.key("control"), lambda s: self.control.put(s.payload.to_bytes())
             )
-            self._status_key = f"rthm/{self.settings.rig}/{messages.STATUS_PREFIX}/{self.name}"
-            queryable = session.declare_queryable(self._status_key, self._on_query)
-            self._subs.append(
-                session.declare_subscriber(
-                    self.key("control"), lambda s: self.control.put(s.payload.to_bytes())
-                )
-            )
-            code = 0
-            try:
-                self.setup()
-                while not self.stop.is_set():
-                    self.poll_control()
-                    if not self.loop_once():
-                        break
-                    self.counters["loops"] += 1
-            except Exception:
-                log.exception("%s failed", self.name)
-                code = 1
-            finally:
-                deadline = time.monotonic() + self.settings.stop_timeout
-                try:
-                    self.make_safe()
-                except Exception:
-                    log.exception("%s: make_safe failed", self.name)
-                    code = code or 1
-                self.close()
-                for sub in self._subs:
-                    sub.undeclare()
-                queryable.undeclare()
-                token.undeclare()
-                if time.monotonic() > deadline:
-                    log.warning("%s: shutdown took longer than %.1f s", self.name,
-                                self.settings.stop_timeout)
+        )
+
+    def serve(self) -> int:
+        """Set up, then loop until stopped or :meth:`loop_once` says so. 0, or 1 on an error."""
+        try:
+            self.setup()
+            while not self.stop.is_set():
+                self.poll_control()
+                if not self.loop_once():
+                    break
+                self.counters["loops"] += 1
+        except Exception:
+            log.exception("%s failed", self.name)
+            return 1
+        return 0
+
+    def detach(self, code: int) -> int:
+        """Make safe, close, leave the session; ``code`` or 1 if that failed."""
+        deadline = time.monotonic() + self.settings.stop_timeout
+        try:
+            self.make_safe()
+        except Exception:
+            log.exception("%s: make_safe failed", self.name)
+            code = code or 1
+        self.close()
+        for sub in self._subs:
+            sub.undeclare()
+        self._queryable.undeclare()
+        self._token.undeclare()
+        if time.monotonic() > deadline:
+            log.warning("%s: shutdown took longer than %.1f s", self.name,
+                        self.settings.stop_timeout)
         return code
 
     def close(self) -> None:
         """Release the service's own resources (files, hardware) after make_safe."""
+
+
+def set_priority(name: str, priority: int) -> bool:
+    """SCHED_FIFO at ``priority`` for this thread and the threads it starts (0: leave the
+    scheduler alone). False after one line on stderr when the system refuses."""
+    if priority <= 0:
+        return True
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as exc:
+        print(f"rthm {name}: cannot run at SCHED_FIFO priority {priority}: {exc} (needs root "
+              "or CAP_SYS_NICE, e.g. LimitRTPRIO= in the unit; or service.priority = 0)",
+              file=sys.stderr)
+        return False
+    return True
+
+
+def open_session(name: str, zs: ZenohSettings) -> Any:
+    """A Zenoh session for service ``name``, or None after one line on stderr."""
+    try:
+        return zenoh.open(zs.zenoh_config())
+    except Exception as exc:
+        endpoints = ", ".join(zs.connect) or "(none)"
+        print(f"rthm {name}: cannot join Zenoh at {endpoints}: {exc}", file=sys.stderr)
+        return None
+
+
+SAFETY_ORDER = ("actuation", "substructure", "estimation", "sensing", "rig", "logger")
+"""The order services of one process are made safe and closed in: the motor first."""
+
+
+def run_group(services: Sequence[Service]) -> int:
+    """Several services in one process (``rthm service sensing+estimation+actuation``).
+
+    One Zenoh session (messages between them are delivered inside the process, with no
+    network hop), one thread per service loop. A signal, or any member that fails, ends the
+    group; a member whose loop ends normally (the actuation after its disable) leaves the
+    others serving, as separate processes would. Members are stopped and shut down one at a
+    time in :data:`SAFETY_ORDER`, so the actuation makes the motor safe while the estimation
+    still delivers wheel angles. Returns 1 if any member failed, else 0.
+    """
+    if not services:
+        raise ValueError("run_group needs at least one service")
+    group_stop = threading.Event()
+    install_signal_handlers(group_stop)
+    first = services[0]
+    name = "+".join(svc.name for svc in services)
+    if not set_priority(name, max(svc.settings.priority for svc in services)):
+        return 2
+    session = open_session(name, first.settings.zenoh)
+    if session is None:
+        return 3
+    codes: dict[str, int] = {}
+
+    def serve(svc: Service) -> None:
+        codes[svc.name] = svc.serve()
+        if codes[svc.name] != 0:
+            group_stop.set()
+
+    local = LocalBus()
+    with session:
+        for svc in services:
+            svc.local = local
+            svc.attach(session)
+        threads = {svc.name: threading.Thread(target=serve, args=(svc,), name=svc.name,
+                                              daemon=True) for svc in services}
+        for th in threads.values():
+            th.start()
+        while not group_stop.is_set() and any(th.is_alive() for th in threads.values()):
+            group_stop.wait(0.1)
+        ordered = sorted(services, key=lambda s: SAFETY_ORDER.index(s.name)
+                         if s.name in SAFETY_ORDER else len(SAFETY_ORDER))
+        code = 0
+        for svc in ordered:
+            svc.stop.set()
+            threads[svc.name].join(svc.settings.stop_timeout)
+            code = max(code, svc.detach(codes.get(svc.name, 1)))
+    return code
 
 
 def install_signal_handlers(stop: threading.Event) -> None:

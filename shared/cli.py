@@ -191,12 +191,35 @@ def cmd_bench(args: argparse.Namespace) -> int:
 def cmd_service(args: argparse.Namespace) -> int:
     import importlib
 
-    from rthm.bus import SERVICE_NAMES
+    from rthm.bus import SERVICE_NAMES, Service, load_service_file, run_group
 
-    if args.name not in SERVICE_NAMES:
-        raise ConfigError(f"unknown service {args.name!r} (known: {', '.join(SERVICE_NAMES)})")
-    module = importlib.import_module(f"rthm.services.{args.name}")
-    return int(module.main(["--config", args.config]))
+    members = args.name.split("+")
+    for name in members:
+        if name not in SERVICE_NAMES:
+            raise ConfigError(f"unknown service {name!r} (known: {', '.join(SERVICE_NAMES)}; "
+                              "join several into one process with +)")
+    if len(set(members)) != len(members):
+        raise ConfigError(f"service {args.name!r} names a service twice")
+    configs = args.config
+    if len(configs) == 1:
+        configs = configs * len(members)
+    if len(configs) != len(members):
+        raise ConfigError(f"--config: one file for all, or one per service ({len(members)}); "
+                          f"got {len(configs)}")
+    if len(members) == 1:
+        module = importlib.import_module(f"rthm.services.{members[0]}")
+        return int(module.main(["--config", configs[0]]))
+    import logging
+
+    logging.basicConfig(level=logging.WARNING, format=f"%(asctime)s {args.name} %(message)s")
+    services: list[Service] = []
+    for name, path in zip(members, configs, strict=True):
+        module = importlib.import_module(f"rthm.services.{name}")
+        cls = next(v for v in vars(module).values() if isinstance(v, type)
+                   and issubclass(v, Service) and v is not Service
+                   and getattr(v, "name", None) == name)
+        services.append(cls(*load_service_file(Path(path))))
+    return run_group(services)
 
 
 def cmd_launch(args: argparse.Namespace) -> int:
@@ -257,7 +280,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     sp = sub.add_parser("service", help="run one service (a process of a deployment)")
     sp.add_argument("name", help="rig, sensing, estimation, substructure, actuation or logger")
-    sp.add_argument("--config", required=True, help="service configuration file (TOML)")
+    sp.add_argument("--config", required=True, action="append",
+                    help="service configuration file (TOML); one per service of a group "
+                         "such as sensing+estimation+actuation, or one for all")
     sp.set_defaults(func=cmd_service)
 
     sp = sub.add_parser("launch", help="run a case distributed over Zenoh (one or more hosts)")

@@ -44,7 +44,7 @@ import numpy as np
 import zenoh
 
 from rthm import messages
-from rthm.bus import SERVICE_NAMES, ZenohSettings
+from rthm.bus import SERVICE_NAMES, ZenohSettings, settings_from_dict
 from rthm.config import Config, ConfigError, to_toml
 
 
@@ -54,6 +54,13 @@ class Host:
     services: tuple[str, ...]
     listen: str = "tcp/127.0.0.1:0"
     connect: str | None = None  # endpoint this host's sessions connect to (default: the hub)
+    # the host's processes: one service each, or several joined by "+" in the deployment
+    # ("sensing+estimation+actuation": one process, one Zenoh session, no network hop between)
+    processes: tuple[tuple[str, ...], ...] = ()
+
+    def __post_init__(self) -> None:
+        if not self.processes:
+            object.__setattr__(self, "processes", tuple((s,) for s in self.services))
 
 
 @dataclass(frozen=True)
@@ -65,6 +72,8 @@ class Deployment:
     router: bool
     hosts: dict[str, Host] = field(default_factory=dict)
     lease: float = 1.0
+    # [settings.SERVICE] tables ("*" for every service): service settings, under --service-set
+    settings: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     def all_services(self) -> list[str]:
         return [s for h in self.hosts.values() for s in h.services]
@@ -81,16 +90,23 @@ def load_deployment(path: Path) -> Deployment:
     z = data.get("zenoh", {})
     hosts: dict[str, Host] = {}
     for name, h in data.get("hosts", {}).items():
-        services = tuple(h.get("services", ()))
+        entries = h.get("services", ())
+        if not isinstance(entries, list | tuple) or not all(isinstance(e, str) for e in entries):
+            raise ConfigError(f"hosts.{name}.services must be a list of service names "
+                              f"(got {entries!r})")
+        processes = tuple(tuple(entry.split("+")) for entry in entries)
+        services = tuple(s for group in processes for s in group)
         for s in services:
             if s not in SERVICE_NAMES:
                 raise ConfigError(f"hosts.{name}.services: unknown service {s!r} "
-                                  f"(known: {', '.join(SERVICE_NAMES)})")
+                                  f"(known: {', '.join(SERVICE_NAMES)}; join several into "
+                                  f"one process with +)")
         connect = h.get("connect")
         if connect is not None and not (isinstance(connect, str) and connect):
             raise ConfigError(f"hosts.{name}.connect must be an endpoint string such as "
                               f"\"tcp/127.0.0.1:7448\" (got {connect!r})")
-        hosts[name] = Host(name, services, str(h.get("listen", "tcp/127.0.0.1:0")), connect)
+        hosts[name] = Host(name, services, str(h.get("listen", "tcp/127.0.0.1:0")), connect,
+                           processes)
     if not hosts:
         raise ConfigError(f"{path}: no [hosts.NAME] table")
     everything = [s for h in hosts.values() for s in h.services]
@@ -104,11 +120,37 @@ def load_deployment(path: Path) -> Deployment:
     mode = str(z.get("mode", "peer"))
     if mode not in ("peer", "client"):
         raise ConfigError(f"zenoh.mode must be peer or client (got {mode!r})")
+    settings = data.get("settings", {})
+    if not isinstance(settings, dict):
+        raise ConfigError(f"{path}: settings must be tables [settings.SERVICE]")
+    for name, table in settings.items():
+        if name != "*" and name not in SERVICE_NAMES:
+            raise ConfigError(f"{path}: [settings.{name}]: unknown service (known: "
+                              f"{', '.join(SERVICE_NAMES)}, or \"*\" for all)")
+        if not isinstance(table, dict):
+            raise ConfigError(f"{path}: settings.{name} must be a table of service settings")
     return Deployment(
         rig=str(dep.get("rig", "lab")), orchestrator=orchestrator, mode=mode,
         hub=str(z.get("hub", "tcp/127.0.0.1:7447")), router=bool(z.get("router", False)),
         hosts=hosts, lease=float(z.get("lease", 1.0)),
+        settings={k: dict(v) for k, v in settings.items()},
     )
+
+
+def service_settings(dep: Deployment, overrides: dict[str, dict[str, Any]]
+                     ) -> dict[str, dict[str, Any]]:
+    """The deployment's [settings.*] tables under the command line's ``--service-set``s,
+    checked for every service of the deployment before anything starts."""
+    merged = {k: dict(v) for k, v in dep.settings.items()}
+    for name, table in overrides.items():
+        merged.setdefault(name, {}).update(table)
+    for name in dep.all_services():
+        table = {**merged.get(name, {}), **merged.get("*", {})}
+        try:
+            settings_from_dict({"service": table})
+        except (ConfigError, TypeError) as exc:
+            raise ConfigError(f"settings of service {name}: {exc}") from None
+    return merged
 
 
 def _service_file(
@@ -160,14 +202,27 @@ class Launcher:
         self.control_seq = 0
 
     # -- processes -------------------------------------------------------------------------
-    def _spawn(self, name: str, path: Path) -> None:
+    def _spawn(self, members: tuple[str, ...], paths: list[Path]) -> None:
+        name = "+".join(members)
         logs = self.out / "logs"
         logs.mkdir(parents=True, exist_ok=True)
         err = (logs / f"{name}.log").open("wb")
+        if len(members) == 1:
+            argv = ["-m", f"rthm.services.{name}", "--config", str(paths[0])]
+        else:
+            argv = ["-m", "rthm.cli", "service", name,
+                    *(a for path in paths for a in ("--config", str(path)))]
         self.procs[name] = subprocess.Popen(
-            [sys.executable, "-m", f"rthm.services.{name}", "--config", str(path)],
-            stdout=err, stderr=subprocess.STDOUT, start_new_session=True,
+            [sys.executable, *argv], stdout=err, stderr=subprocess.STDOUT,
+            start_new_session=True,
         )
+
+    def _process_of(self, service: str) -> str | None:
+        """The key in :attr:`procs` of the process running ``service`` on this host."""
+        for name in self.procs:
+            if service in name.split("+"):
+                return name
+        return None
 
     def _terminate(self, names: list[str], timeout: float = 5.0) -> None:
         for name in names:
@@ -289,10 +344,11 @@ class Launcher:
             previous = signal.signal(signal.SIGTERM, _raise_exit)  # SIGTERM runs `finally`
             code = 1
             try:
-                for name in self.host.services:
-                    path = _service_file(self.out, name, self.dep, self.host, self.config,
-                                         epoch, self.extra)
-                    self._spawn(name, path)
+                for members in self.host.processes:
+                    self._spawn(members, [
+                        _service_file(self.out, name, self.dep, self.host, self.config, epoch,
+                                      self.extra)
+                        for name in members])
                 code = self._orchestrate(control, epoch, duration) if self.orchestrating \
                     else self._follow()
             finally:
@@ -303,11 +359,13 @@ class Launcher:
                     except Exception:  # the session may be gone; the local SIGTERMs remain
                         pass
                 # the actuation first, given its stop time to hold and disable, then the rest
-                self._terminate(["actuation"], timeout=8.0)
-                order: list[str] = [
-                    n for n in ("substructure", "estimation", "sensing", "rig")
-                    if n in self.procs
-                ]
+                first = self._process_of("actuation")
+                self._terminate([first] if first else [], timeout=8.0)
+                order: list[str] = []
+                for service in ("substructure", "estimation", "sensing", "rig"):
+                    key = self._process_of(service)
+                    if key is not None and key != first and key not in order:
+                        order.append(key)
                 self._terminate(order)
                 self._terminate([n for n in self.procs if n not in order])
                 signal.signal(signal.SIGTERM, previous)
@@ -355,13 +413,20 @@ class Launcher:
         self._control(control, "estop" if problem else "stop", clock())
         if problem:
             print(f"\nrthm launch: {problem}; stopped the test", file=sys.stderr)
-        p = self.procs.get("actuation")
-        if p is not None:
+        key = self._process_of("actuation")
+        if key == "actuation":  # its own process ends after the disable
             try:
-                p.wait(5.0)
-                self.finished_ok.add("actuation")
+                self.procs[key].wait(5.0)
+                self.finished_ok.add(key)
             except subprocess.TimeoutExpired:
                 pass
+        elif key is not None:  # it shares a process: wait for the disable on motor_cmd
+            until = time.monotonic() + 5.0
+            while time.monotonic() < until:
+                cmd = self.latest.get("motor_cmd")
+                if cmd is not None and not cmd["enabled"]:
+                    break
+                time.sleep(0.05)
         time.sleep(0.3)
         return 1 if problem else 0
 
@@ -526,6 +591,7 @@ def cmd_launch(args: Any) -> int:
             shutil.rmtree(previous)
         old_log.rename(previous)
         print(f"rthm launch: moved the previous raw log to {previous}", file=sys.stderr)
+    extra = service_settings(dep, extra)
     launcher = Launcher(dep, host, config, out, startup=args.startup, service_settings=extra)
     code = launcher.run(config.run.duration)
     if code != 0 or not launcher.orchestrating:

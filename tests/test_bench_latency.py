@@ -87,7 +87,9 @@ def _json_has_finite_percentiles_and_the_documented_structure(quick: dict[str, A
     assert set(hop["inbox"]) == {"received", "bad", "gaps", "stale"}
 
     loops = figures["loop"]
-    assert [lp["rate"] for lp in loops] == figures["plan"]["loop_rates"]
+    assert [(lp["rate"], lp["layout"], lp["priority"]) for lp in loops] == [
+        (rate, layout, priority) for rate, _, layout, priority in figures["plan"]["loops"]]
+    assert [lp["layout"] for lp in loops] == ["separate", "colocated"]  # the quick plan
     for lp in loops:
         _check_percentiles(lp["latency"], lp["answered"])
         _check_percentiles(lp["lateness"])
@@ -104,8 +106,10 @@ def _json_has_finite_percentiles_and_the_documented_structure(quick: dict[str, A
         assert 0 <= lp["logger"]["state_logged"] <= lp["samples"]
         assert all(Path(f).exists() for f in lp["logger"]["files"])
 
-    assert set(figures["targets"]) == {"hop_ratio_p50", "loop_100hz", "loop_1000hz",
+    assert set(figures["targets"]) == {"hop_ratio_p50", "loop_100hz", "loop_1000hz_colocated",
                                        "logger_lost"}
+    assert figures["targets"]["loop_1000hz_colocated"]["target"] == 0.0015
+    assert figures["targets"]["loop_100hz"]["target"] == pytest.approx(0.01)
     for t in figures["targets"].values():
         assert set(t) == {"value", "target", "met", "summary"} and isinstance(t["met"], bool)
         assert t["summary"] in quick["printed"]

@@ -1,0 +1,228 @@
+"""Several services in one process (rthm.bus.run_group, ``rthm service a+b+c``, deployments
+with ``"sensing+estimation+actuation"``) and service settings in deployment files."""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+import threading
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from rthm import messages
+from rthm.bus import LocalBus, Service, ServiceSettings, ZenohSettings, run_group
+from rthm.cases import resolve
+from rthm.config import ConfigError
+from rthm.launch import load_deployment, service_settings
+
+ROOT = Path(__file__).resolve().parents[1]
+STATE = {"theta_e": 0.01, "x_us": 0.2, "force_meas": 3.0, "theta_M": 0.4, "period": 0.02}
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+# -- deployment files -------------------------------------------------------------------------
+def write(tmp: Path, text: str) -> Path:
+    path = tmp / "dep.toml"
+    path.write_text(text)
+    return path
+
+
+HEAD = '[deployment]\nrig = "lab"\n[zenoh]\nmode = "peer"\n'
+
+
+def test_a_plus_joins_services_into_one_process(tmp_path: Path) -> None:
+    dep = load_deployment(ROOT / "deploy" / "local-rigside.toml")
+    host = dep.hosts["local"]
+    assert host.processes == (("rig",), ("sensing", "estimation", "actuation"),
+                              ("substructure",), ("logger",))
+    assert sorted(dep.all_services()) == sorted(
+        ["rig", "sensing", "estimation", "actuation", "substructure", "logger"])
+    plain = load_deployment(ROOT / "deploy" / "local.toml").hosts["local"]
+    assert all(len(p) == 1 for p in plain.processes)
+
+
+@pytest.mark.parametrize("services, error", [
+    ('["rig", "sensing+estimaton+actuation", "substructure", "logger"]',
+     "unknown service 'estimaton'"),
+    ('["rig", "sensing+estimation", "estimation+actuation", "substructure", "logger"]',
+     "service 'estimation' must run on exactly one host"),
+    ('"rig"', "must be a list of service names"),
+])
+def test_bad_groups_are_named(tmp_path: Path, services: str, error: str) -> None:
+    path = write(tmp_path, HEAD + f"[hosts.local]\nservices = {services}\n")
+    with pytest.raises(ConfigError, match=error):
+        load_deployment(path)
+
+
+def test_settings_tables_reach_the_services_under_the_command_line(tmp_path: Path) -> None:
+    path = write(tmp_path, HEAD + '[hosts.local]\nservices = ["rig", "sensing", "estimation", '
+                 '"substructure", "actuation", "logger"]\n'
+                 '[settings.actuation]\nstaleness = 0.3\npriority = 40\n'
+                 '[settings."*"]\nstop_timeout = 4.0\n')
+    dep = load_deployment(path)
+    merged = service_settings(dep, {"actuation": {"priority": 10}})
+    assert merged["actuation"] == {"staleness": 0.3, "priority": 10}
+    assert merged["*"] == {"stop_timeout": 4.0}
+
+
+@pytest.mark.parametrize("table, error", [
+    ("[settings.actuaton]\nstaleness = 0.3\n", r"\[settings.actuaton\]: unknown service"),
+    ("[settings.actuation]\npriority = 120\n", "priority must be an integer 0-99"),
+    ("[settings.actuation]\nstaleness = \"soon\"\n", "staleness must be float"),
+    ("[settings.sensing]\nprioritty = 5\n", "unknown key service.prioritty"),
+])
+def test_bad_settings_fail_before_anything_starts(tmp_path: Path, table: str,
+                                                  error: str) -> None:
+    path = write(tmp_path, HEAD + '[hosts.local]\nservices = ["rig", "sensing", "estimation", '
+                 '"substructure", "actuation", "logger"]\n' + table)
+    with pytest.raises(ConfigError, match=error):
+        service_settings(load_deployment(path), {})
+
+
+def test_the_cli_refuses_a_bad_group(tmp_path: Path) -> None:
+    cfg = tmp_path / "svc.toml"
+    cfg.write_text('[service]\nrig = "lab"\n')
+    for name, configs, error in (
+            ("sensing+sensing", [cfg], "names a service twice"),
+            ("sensing+estimation", [cfg, cfg, cfg], "one file for all, or one per service"),
+            ("sensing+rigg", [cfg], "unknown service 'rigg'")):
+        args = [a for c in configs for a in ("--config", str(c))]
+        done = subprocess.run([sys.executable, "-m", "rthm.cli", "service", name, *args],
+                              capture_output=True, text=True, timeout=60)
+        assert done.returncode == 2, done.stderr
+        assert error in done.stderr
+
+
+# -- in-process delivery -------------------------------------------------------------------
+def test_the_local_bus_hands_each_payload_to_every_registered_inbox_once() -> None:
+    bus = LocalBus()
+    a, b, other = messages.Inbox("state"), messages.Inbox("state"), messages.Inbox("latency")
+    bus.register("state", a)
+    bus.register("state", b)
+    bus.register("latency", other)
+    for k in range(5):
+        bus.deliver("state", messages.encode("state", seq=k, t=0.02 * k, **STATE))
+    bus.deliver("state", b"\x00garbage")
+    assert (a.received, b.received, other.received) == (5, 5, 0)
+    assert a.bad == b.bad == 1 and a.latest() is not None and a.latest()["seq"] == 4
+
+
+class Producer(Service):
+    name = "sensing"
+
+    def setup(self) -> None:
+        self.publisher("state")
+        self.sent = 0
+
+    def loop_once(self) -> bool:
+        self.stop.wait(0.005)
+        self.publish("state", 0.02 * self.sent, **STATE)
+        self.sent += 1
+        return self.sent < 200
+
+
+class Consumer(Service):
+    name = "estimation"
+
+    def setup(self) -> None:
+        self.states = self.subscribe("state", history=1000)
+        self.seen: list[int] = []
+        self.idle = 0
+
+    def loop_once(self) -> bool:
+        for msg, _ in self.states.drain():
+            self.seen.append(msg["seq"])
+        self.idle = self.idle + 1 if not self.states.received or len(self.seen) >= 200 else 0
+        self.stop.wait(0.01)
+        return self.idle < 50
+
+
+class Failing(Service):
+    name = "substructure"
+
+    def setup(self) -> None:
+        self.loops = 0
+
+    def loop_once(self) -> bool:
+        self.loops += 1
+        if self.loops == 20:
+            raise RuntimeError("a bug")
+        self.stop.wait(0.01)
+        return True
+
+
+def settings() -> ServiceSettings:
+    return ServiceSettings(rig=f"group{free_port()}", stop_timeout=2.0, zenoh=ZenohSettings(
+        mode="peer", listen=(f"tcp/127.0.0.1:{free_port()}",)))
+
+
+def in_thread(services: list[Service]) -> dict[str, Any]:
+    """run_group off the main thread (no signal handlers in pytest's process)."""
+    out: dict[str, Any] = {}
+    th = threading.Thread(target=lambda: out.update(code=run_group(services)))
+    th.start()
+    th.join(60.0)
+    assert not th.is_alive(), "run_group did not return"
+    return out
+
+
+def test_members_talk_in_process_once_per_message_and_end_by_themselves() -> None:
+    """Every state reaches the consumer exactly once: through the local bus, not also through
+    Zenoh's own in-session delivery."""
+    _, cfg = resolve("hybrid_case1")
+    s = settings()
+    producer, consumer = Producer(s, cfg), Consumer(s, cfg)
+    assert in_thread([producer, consumer])["code"] == 0
+    assert producer.sent == 200
+    assert consumer.seen == list(range(200))
+    assert consumer.states.received == 200 and consumer.states.gaps == 0
+
+
+def test_a_failing_member_ends_the_group_with_code_1() -> None:
+    _, cfg = resolve("hybrid_case1")
+    s = settings()
+    consumer, failing = Consumer(s, cfg), Failing(s, cfg)
+    consumer.idle = -10**9  # would wait forever without the failure
+
+    class Patient(Consumer):
+        def loop_once(self) -> bool:
+            self.stop.wait(0.01)
+            return True
+
+    patient = Patient(s, cfg)
+    assert in_thread([patient, failing])["code"] == 1
+    assert failing.loops == 20 and patient.stop.is_set()
+
+
+# -- the whole loop --------------------------------------------------------------------------
+@pytest.mark.zenoh
+@pytest.mark.xdist_group("zenoh")
+def test_case_one_runs_with_the_rig_side_loop_in_one_process(tmp_path: Path) -> None:
+    """deploy/local-rigside.toml's layout, 20 s of Case I: the launcher ends 0, the run agrees
+    with the baseline as the per-process layout does, and the sample → command delay is
+    shorter than one period."""
+    port = free_port()
+    text = (ROOT / "deploy" / "local-rigside.toml").read_text()
+    dep = tmp_path / "rigside.toml"
+    dep.write_text(text.replace('rig = "lab"', f'rig = "rigside{port}"')
+                   .replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{port}"))
+    out = tmp_path / "run"
+    done = subprocess.run(
+        [sys.executable, "-m", "rthm.cli", "launch", str(dep), "--case", "hybrid_case1",
+         "--duration", "20", "--startup", "12", "--no-report", "--out", str(out)],
+        capture_output=True, text=True, timeout=150)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert (out / "logs" / "sensing+estimation+actuation.log").exists()
+    kpis = json.loads((out / "kpis.json").read_text())
+    assert kpis["all_finite"]
+    assert kpis["x_P_nrmse"] < 0.05
+    assert kpis["command_delay"]["median"] < 0.02
