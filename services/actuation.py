@@ -43,6 +43,7 @@ class ActuationService(Service):
         self.est_at = -math.inf  # rig time the last estimate arrived
         self.command = math.nan
         self.enabled = False
+        self.final = False  # set by the shutdown: the drive stays disabled
         self.safe_since: float | None = None
         self.reason = ""
         for k in ("safe_entries", "stale_refs", "stale_inputs"):
@@ -71,19 +72,28 @@ class ActuationService(Service):
         self.safe_since = self.clock.now()
 
     # -- loop ------------------------------------------------------------------------------
+    def _take_estimate(self, timeout: float) -> bool:
+        """Wait up to ``timeout`` for a new estimate; True if one came."""
+        if timeout > 0:
+            version, msg = self.inputs.wait(self._version, timeout=timeout)
+        else:
+            version, msg = self.inputs.take(self._version)
+        if msg is None:
+            return False
+        self._version = version
+        self.est = Estimate(
+            t=msg["t"], theta_w=msg["theta_w"], theta_w_pred=msg["theta_w_pred"],
+            x_P_hat=msg["x_P_hat"], x_pred=msg["x_pred"], force_hat=msg["force_hat"],
+            force_meas=msg["force_meas"], theta_M=msg["theta_M"], horizon=msg["horizon"],
+            horizon_sub=msg["horizon_sub"],
+        )
+        self.est_at = self.clock.now()
+        return True
+
     def loop_once(self) -> bool:
         period = self.config.loop.period
-        version, msg = self.inputs.wait(self._version, timeout=period / 2)
+        fresh = self._take_estimate(period / 2)
         now = self.clock.now()
-        if msg is not None:
-            self._version = version
-            self.est = Estimate(
-                t=msg["t"], theta_w=msg["theta_w"], theta_w_pred=msg["theta_w_pred"],
-                x_P_hat=msg["x_P_hat"], x_pred=msg["x_pred"], force_hat=msg["force_hat"],
-                force_meas=msg["force_meas"], theta_M=msg["theta_M"], horizon=msg["horizon"],
-                horizon_sub=msg["horizon_sub"],
-            )
-            self.est_at = now
         limit = self.settings.staleness
         for ref_msg, arrived in self.refs.drain():
             if ref_msg["t"] > now + limit:  # echoes a sample time from the future: refuse it
@@ -99,9 +109,9 @@ class ActuationService(Service):
         if self.state in ("running", "armed") and now - self.est_at > limit:
             self.counters["stale_inputs"] += 1
             self._enter_safe("safe", "no estimate")
-        if msg is None and self.state not in ("safe", "stopped"):
+        if not fresh and self.state not in ("safe", "stopped"):
             return True
-        self._actuate(now, fresh=msg is not None)
+        self._actuate(now, fresh=fresh)
         return not (self.state in ("safe", "stopped") and not self.enabled
                     and self.reason in ("stop", "estop"))
 
@@ -109,7 +119,7 @@ class ActuationService(Service):
         est = self.est
         if est is None:
             return
-        ref = self.buffer.at(est.t)
+        ref = self.buffer.at(est.t) if self.state == "running" else None
         force_ref = force_ff = math.nan
         if self.state == "armed":
             force_ref = force_ff = self.hold_force
@@ -143,6 +153,8 @@ class ActuationService(Service):
         def finite(v: float) -> float:
             return v if math.isfinite(v) and abs(v) < 1e4 else 0.0
 
+        if self.final:
+            self.enabled = False
         self.publish("motor_cmd", t, angle=self.command, enabled=self.enabled,
                      state=self.state, force_ref=finite(force_ref), force_ff=finite(force_ff))
 
@@ -154,14 +166,27 @@ class ActuationService(Service):
         deadline = time.monotonic() + min(self.settings.safe_hold, self.settings.stop_timeout / 2)
         try:
             while time.monotonic() < deadline and self.enabled:
-                self._actuate(self.clock.now(), fresh=False)
-                time.sleep(self.config.loop.period)
+                # hold against the newest wheel angle while the estimation still delivers
+                fresh = self._take_estimate(self.config.loop.period)
+                self._actuate(self.clock.now(), fresh=fresh)
         finally:
-            # the last word is always a disable, whatever failed before it
+            # the last word is always a disable, whatever failed before it; from here on no
+            # command (not even one of a loop thread that has not ended) enables the drive
+            self.final = True
             self.enabled = False
             if not (math.isfinite(self.command) and abs(self.command) < 1e6):
                 self.command = self.est.theta_M
             self._publish_command(self.est.t)
+
+    def last_words(self) -> None:
+        """A second signal: no hold; the drive is told to disable before the process goes."""
+        if not getattr(self, "enabled", False) or self.est is None:
+            return
+        self.final = True
+        self.enabled = False
+        if not (math.isfinite(self.command) and abs(self.command) < 1e6):
+            self.command = self.est.theta_M
+        self._publish_command(self.est.t)
 
     def status(self) -> dict[str, object]:
         return {"reason": getattr(self, "reason", ""),

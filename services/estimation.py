@@ -53,7 +53,8 @@ class EstimationService(Service):
 
     def status(self) -> dict[str, object]:
         est = getattr(self, "estimation", None)
-        return {"latency_estimate": est.latency_state.latency if est else 0.0}
+        return {"latency_estimate": est.latency_state.latency if est else 0.0,
+                "irregular_predictions": est.irregular if est else 0}
 
 
 def main(argv: list[str] | None = None) -> int:

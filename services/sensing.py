@@ -3,6 +3,7 @@ to absolute deadlines and counts overruns (STYLE 7)."""
 
 from __future__ import annotations
 
+import collections
 import math
 import time
 from typing import Any
@@ -20,8 +21,10 @@ class SensingService(Service):
 
     def setup(self) -> None:
         self.publisher("state")
-        self.frames = self.subscribe("sense")
+        self.frames = self.subscribe("sense", history=64)
+        self.recent: collections.deque[dict[str, Any]] = collections.deque(maxlen=64)
         self._version = 0
+        self.last_t = -math.inf
         self.sensing = Sensing(calibration_of(self.config.rig))
         self.period = T = self.config.loop.period
         # tick on the loop period's grid of the rig clock, a little after the rig's frame of
@@ -37,15 +40,16 @@ class SensingService(Service):
         instant = self.ticks.wait(self.stop) - self.SAMPLE_OFFSET
         if self.stop.is_set():
             return False
-        version, raw = self.frames.take(self._version)
-        if raw is not None and raw["t"] < instant - 1e-6:
+        self._collect()
+        if not self.recent or self.recent[-1]["t"] < instant - 1e-6:
             # the rig's frame of this instant is late (scheduling): wait a little for it, so
             # the sample stays on the grid rather than one stream period early
-            version, raw = self._wait_for_frame(instant, version, raw)
+            self._wait_for_frame(instant)
+        raw = self._frame_at(instant)
         if raw is None:
             self.counters["stale_frames"] += 1
             return True
-        self._version = version
+        self.last_t = raw["t"]
         m = self.sensing.measure(SensorFrame(
             t=raw["t"], counter=raw["counter"], encoder_count=raw["encoder_count"],
             us_echo=raw["us_echo"], bridge_voltage=raw["bridge_voltage"],
@@ -56,20 +60,35 @@ class SensingService(Service):
         self.counters["overruns"] = self.ticks.overruns
         return True
 
-    def _wait_for_frame(self, instant: float, version: int,
-                        raw: dict[str, Any]) -> tuple[int, dict[str, Any]]:
-        """(version, newest frame) once one at or after ``instant`` is in, or after
-        FRAME_WAIT."""
+    def _collect(self) -> None:
+        self._version, _ = self.frames.take(self._version)  # what wait() counts from
+        for msg, _ in self.frames.drain():
+            if not self.recent or msg["t"] > self.recent[-1]["t"]:
+                self.recent.append(msg)
+
+    def _frame_at(self, instant: float) -> dict[str, Any] | None:
+        """The newest frame at or before ``instant`` (when woken late, the frame of the grid
+        instant, not a newer one), newer than the last sample; else the oldest newer one."""
+        chosen = None
+        for msg in reversed(self.recent):
+            if msg["t"] <= self.last_t:
+                break
+            chosen = msg
+            if msg["t"] <= instant + 1e-6:
+                break
+        return chosen
+
+    def _wait_for_frame(self, instant: float) -> None:
+        """Collect frames until one at or after ``instant`` is in, or FRAME_WAIT passes."""
         give_up = time.monotonic() + self.FRAME_WAIT * self.period
-        while raw["t"] < instant - 1e-6:
+        while not self.recent or self.recent[-1]["t"] < instant - 1e-6:
             left = give_up - time.monotonic()
             if left <= 0 or self.stop.is_set():
                 self.counters["late_frames"] += 1
-                break
-            newer_version, newer = self.frames.wait(version, timeout=left)
+                return
+            _, newer = self.frames.wait(self._version, timeout=left)
             if newer is not None:
-                version, raw = newer_version, newer
-        return version, raw
+                self._collect()
 
     def status(self) -> dict[str, object]:
         lateness = getattr(self, "ticks", None)

@@ -4,11 +4,13 @@ A service is a thin adapter (STYLE 5): Zenoh callbacks decode and store into an
 :class:`~rthm.messages.Inbox` (STYLE 8); the service's own loop reads, steps its blocks and
 publishes. One session per process, always closed (DESIGN §5); publishers are declared once;
 SIGINT/SIGTERM set an event and the service makes its output safe, undeclares and closes within
-``stop_timeout``; a second signal exits at once (STYLE 11).
+``stop_timeout``; a second signal exits at once (STYLE 11), after :meth:`Service.last_words`
+(the actuation's disable).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -246,6 +248,10 @@ class Service:
     def make_safe(self) -> None:
         """Bring the service's output to a safe state (called first on shutdown)."""
 
+    def last_words(self) -> None:
+        """On a second signal, just before the process is forced out: the least that must
+        still be said (the actuation's disable). Called from the signal handler."""
+
     def status(self) -> dict[str, Any]:
         return {}
 
@@ -272,6 +278,17 @@ class Service:
         except Exception as exc:  # a failed reply must never kill the service
             log.warning("status reply failed: %s", exc)
 
+    def _config_payload(self) -> bytes:
+        body = {"service": self.name, "settings": dataclasses.asdict(self.settings),
+                "config": self.config.to_dict()}
+        return msgpack.packb(body, use_bin_type=True, default=str)
+
+    def _on_config_query(self, query: Any) -> None:
+        try:
+            query.reply(self._config_key, self._config_payload())
+        except Exception as exc:  # a failed reply must never kill the service
+            log.warning("config reply failed: %s", exc)
+
     def poll_control(self) -> None:
         version, msg = self.control.take(self._control_version)
         if msg is not None:
@@ -280,7 +297,7 @@ class Service:
 
     def run(self) -> int:
         """Open the session, serve until stopped, shut down safely. Returns the exit code."""
-        install_signal_handlers(self.stop)
+        install_signal_handlers(self.stop, self.last_words)
         if not set_priority(self.name, self.settings.priority):
             return 2
         session = open_session(self.name, self.settings.zenoh)
@@ -300,6 +317,9 @@ class Service:
         )
         self._status_key = f"rthm/{self.settings.rig}/{messages.STATUS_PREFIX}/{self.name}"
         self._queryable = session.declare_queryable(self._status_key, self._on_query)
+        self._config_key = f"rthm/{self.settings.rig}/{messages.CONFIG_PREFIX}/{self.name}"
+        self._config_queryable = session.declare_queryable(self._config_key,
+                                                           self._on_config_query)
         self._subs.append(
             session.declare_subscriber(
                 self.key("control"), lambda s: self.control.put(s.payload.to_bytes())
@@ -332,6 +352,7 @@ class Service:
         for sub in self._subs:
             sub.undeclare()
         self._queryable.undeclare()
+        self._config_queryable.undeclare()
         self._token.undeclare()
         if time.monotonic() > deadline:
             log.warning("%s: shutdown took longer than %.1f s", self.name,
@@ -371,6 +392,10 @@ SAFETY_ORDER = ("actuation", "substructure", "estimation", "sensing", "rig", "lo
 """The order services of one process are made safe and closed in: the motor first."""
 
 
+def _safety_rank(svc: Service) -> int:
+    return SAFETY_ORDER.index(svc.name) if svc.name in SAFETY_ORDER else len(SAFETY_ORDER)
+
+
 def run_group(services: Sequence[Service]) -> int:
     """Several services in one process (``rthm service sensing+estimation+actuation``).
 
@@ -379,13 +404,24 @@ def run_group(services: Sequence[Service]) -> int:
     group; a member whose loop ends normally (the actuation after its disable) leaves the
     others serving, as separate processes would. Members are stopped and shut down one at a
     time in :data:`SAFETY_ORDER`, so the actuation makes the motor safe while the estimation
-    still delivers wheel angles. Returns 1 if any member failed, else 0.
+    still delivers wheel angles. Returns 1 if any member failed, else 0. The members must
+    share their rig name and Zenoh settings (ValueError otherwise).
     """
     if not services:
         raise ValueError("run_group needs at least one service")
-    group_stop = threading.Event()
-    install_signal_handlers(group_stop)
     first = services[0]
+    for svc in services[1:]:
+        if (svc.settings.rig, svc.settings.zenoh) != (first.settings.rig, first.settings.zenoh):
+            raise ValueError(f"services {first.name} and {svc.name} of one process need the "
+                             "same service.rig and [zenoh] settings")
+    signalled = threading.Event()  # a signal: set only by the handler
+    failed = threading.Event()  # a member's loop raised
+
+    def last_words() -> None:
+        for svc in sorted(services, key=_safety_rank):
+            svc.last_words()
+
+    install_signal_handlers(signalled, last_words)
     name = "+".join(svc.name for svc in services)
     if not set_priority(name, max(svc.settings.priority for svc in services)):
         return 2
@@ -397,7 +433,7 @@ def run_group(services: Sequence[Service]) -> int:
     def serve(svc: Service) -> None:
         codes[svc.name] = svc.serve()
         if codes[svc.name] != 0:
-            group_stop.set()
+            failed.set()
 
     local = LocalBus()
     with session:
@@ -408,23 +444,36 @@ def run_group(services: Sequence[Service]) -> int:
                                               daemon=True) for svc in services}
         for th in threads.values():
             th.start()
-        while not group_stop.is_set() and any(th.is_alive() for th in threads.values()):
-            group_stop.wait(0.1)
-        ordered = sorted(services, key=lambda s: SAFETY_ORDER.index(s.name)
-                         if s.name in SAFETY_ORDER else len(SAFETY_ORDER))
+        while not (signalled.is_set() or failed.is_set()) and any(
+                th.is_alive() for th in threads.values()):
+            signalled.wait(0.05)
         code = 0
-        for svc in ordered:
+        for svc in sorted(services, key=_safety_rank):
             svc.stop.set()
-            threads[svc.name].join(svc.settings.stop_timeout)
-            code = max(code, svc.detach(codes.get(svc.name, 1)))
+            thread = threads[svc.name]
+            thread.join(svc.settings.stop_timeout)
+            if thread.is_alive():
+                log.warning("%s: its loop did not end within %.1f s; shutting it down anyway",
+                            svc.name, svc.settings.stop_timeout)
+            try:
+                code = max(code, svc.detach(codes.get(svc.name, 1)))
+            except Exception:  # the next members must still be shut down
+                log.exception("%s: shutdown failed", svc.name)
+                code = 1
     return code
 
 
-def install_signal_handlers(stop: threading.Event) -> None:
-    """SIGINT/SIGTERM set ``stop``; a second one exits at once."""
+def install_signal_handlers(stop: threading.Event,
+                            last_words: Callable[[], None] | None = None) -> None:
+    """SIGINT/SIGTERM set ``stop``; a second one exits at once, after ``last_words``."""
 
     def handler(signum: int, frame: FrameType | None) -> None:
         if stop.is_set():
+            if last_words is not None:
+                try:
+                    last_words()
+                except Exception:  # leaving regardless: nothing may keep the process here
+                    pass
             os._exit(128 + signum)
         stop.set()
 

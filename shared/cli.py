@@ -219,7 +219,10 @@ def cmd_service(args: argparse.Namespace) -> int:
                    and issubclass(v, Service) and v is not Service
                    and getattr(v, "name", None) == name)
         services.append(cls(*load_service_file(Path(path))))
-    return run_group(services)
+    try:
+        return run_group(services)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
 
 
 def cmd_launch(args: argparse.Namespace) -> int:

@@ -167,7 +167,7 @@ class PredictorConfig:
                         "loop latency (DESIGN §4); false: by horizon + fixed_latency")
     fixed_latency: float = _p(0.0, "s", "the latency term of a fixed horizon (adaptive off), "
                               "e.g. the loop latency measured with no added delay", lo=0.0,
-                              hi=10.0)
+                              hi=5.0)
     latency_window: int = _p(25, "-", "samples in the running median of the measured latency",
                              lo=1, hi=10000)
     latency_rate: float = _p(0.05, "s/s", "largest rate of change of the latency estimate",

@@ -137,19 +137,32 @@ def load_deployment(path: Path) -> Deployment:
     )
 
 
+LAUNCHER_KEYS = ("rig", "epoch", "out")
+"""Service settings the launcher sets itself (from the deployment and its clock)."""
+
+
 def service_settings(dep: Deployment, overrides: dict[str, dict[str, Any]]
                      ) -> dict[str, dict[str, Any]]:
-    """The deployment's [settings.*] tables under the command line's ``--service-set``s,
+    """Each service's settings: the deployment's ``[settings."*"]``, then its
+    ``[settings.NAME]``, then the command line's ``*.key`` and ``NAME.key`` (later wins);
     checked for every service of the deployment before anything starts."""
-    merged = {k: dict(v) for k, v in dep.settings.items()}
-    for name, table in overrides.items():
-        merged.setdefault(name, {}).update(table)
+    for source, tables in (("deployment [settings]", dep.settings), ("--service-set", overrides)):
+        for name, table in tables.items():
+            if name != "*" and name not in SERVICE_NAMES:
+                raise ConfigError(f"{source}: unknown service {name!r} (known: "
+                                  f"{', '.join(SERVICE_NAMES)}, or * for all)")
+            for key in table:
+                if key in LAUNCHER_KEYS:
+                    raise ConfigError(f"{source}: {name}.{key} is set by the launcher")
+    merged: dict[str, dict[str, Any]] = {}
     for name in dep.all_services():
-        table = {**merged.get(name, {}), **merged.get("*", {})}
+        table = {**dep.settings.get("*", {}), **dep.settings.get(name, {}),
+                 **overrides.get("*", {}), **overrides.get(name, {})}
         try:
             settings_from_dict({"service": table})
         except (ConfigError, TypeError) as exc:
             raise ConfigError(f"settings of service {name}: {exc}") from None
+        merged[name] = table
     return merged
 
 
@@ -157,8 +170,8 @@ def _service_file(
     out: Path, name: str, dep: Deployment, host: Host, config: Config, epoch: float,
     extra: dict[str, Any],
 ) -> Path:
-    service = {"rig": dep.rig, "epoch": epoch, "out": str(out), **extra.get(name, {}),
-               **extra.get("*", {})}
+    service = {"rig": dep.rig, "epoch": epoch, "out": str(out), **extra.get("*", {}),
+               **extra.get(name, {})}
     zen = {
         "mode": dep.mode,
         "connect": [host.connect or dep.hub],
@@ -293,7 +306,8 @@ class Launcher:
             if p.poll() is not None and name not in self.finished_ok:
                 return f"service {name} exited with code {p.returncode}: {self._log_tail(name)}"
         with self._lock:
-            remote_lost = [n for n in self.lost if n not in self.procs]
+            local = {s for key in self.procs for s in key.split("+")}
+            remote_lost = [n for n in self.lost if n not in local]
         if remote_lost:
             return f"service {remote_lost[0]} disappeared (liveliness token lost)"
         return None
@@ -393,7 +407,7 @@ class Launcher:
 
     def _orchestrate(self, control: Any, epoch: float, duration: float) -> int:
         clock = lambda: time.monotonic() - epoch  # noqa: E731 - the rig clock
-        problem = self._wait_alive(epoch - 1.0)
+        problem = self._wait_alive(epoch - 1.0) or self._check_configs()
         if problem:
             print(f"rthm launch: {problem}", file=sys.stderr)
             return 1
@@ -422,13 +436,31 @@ class Launcher:
                 pass
         elif key is not None:  # it shares a process: wait for the disable on motor_cmd
             until = time.monotonic() + 5.0
-            while time.monotonic() < until:
+            while time.monotonic() < until and self.procs[key].poll() is None:
                 cmd = self.latest.get("motor_cmd")
                 if cmd is not None and not cmd["enabled"]:
                     break
                 time.sleep(0.05)
         time.sleep(0.3)
         return 1 if problem else 0
+
+    def _check_configs(self) -> str | None:
+        """Every service of the deployment, on any host, runs this launcher's configuration:
+        a host whose launcher got another case or ``--set`` would make the test invalid."""
+        ours = msgpack.unpackb(msgpack.packb(self.config.to_dict(), use_bin_type=True,
+                                             default=str), raw=False)
+        for name in self.dep.all_services():
+            try:
+                theirs = config_of(self.session, self.dep.rig, name, timeout=2.0)["config"]
+            except (TimeoutError, KeyError):
+                return f"service {name} did not report its configuration"
+            diff = _first_difference(ours, theirs)
+            if diff is not None:
+                key, mine, other = diff
+                return (f"service {name} runs another configuration ({key} = {other!r} there, "
+                        f"{mine!r} here): start every host's launcher with the same case and "
+                        "--set")
+        return None
 
     def _follow(self) -> int:
         while not self.stopped.is_set():
@@ -582,6 +614,7 @@ def cmd_launch(args: Any) -> int:
         except tomllib.TOMLDecodeError:
             value = raw
         extra.setdefault(svc, {})[k] = value
+    extra = service_settings(dep, extra)  # before anything is written or moved
     out.mkdir(parents=True, exist_ok=True)
     old_log = out / "log"
     if old_log.exists() and any(old_log.glob("*.mcap")):
@@ -591,7 +624,6 @@ def cmd_launch(args: Any) -> int:
             shutil.rmtree(previous)
         old_log.rename(previous)
         print(f"rthm launch: moved the previous raw log to {previous}", file=sys.stderr)
-    extra = service_settings(dep, extra)
     launcher = Launcher(dep, host, config, out, startup=args.startup, service_settings=extra)
     code = launcher.run(config.run.duration)
     if code != 0 or not launcher.orchestrating:
@@ -617,6 +649,29 @@ def cmd_launch(args: Any) -> int:
     return 0
 
 
+def _first_difference(a: Any, b: Any, key: str = "") -> tuple[str, Any, Any] | None:
+    """(dotted key, a's value, b's value) of the first place two nested maps differ."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b)):
+            sub = f"{key}.{k}" if key else str(k)
+            if k not in a or k not in b:
+                return sub, a.get(k), b.get(k)
+            found = _first_difference(a[k], b[k], sub)
+            if found is not None:
+                return found
+        return None
+    return None if a == b else (key, a, b)
+
+
+def config_of(session: Any, rig: str, service: str, timeout: float = 1.0) -> dict[str, Any]:
+    """Query one service's configuration: {"service", "settings", "config"}."""
+    for reply in session.get(f"rthm/{rig}/{messages.CONFIG_PREFIX}/{service}", timeout=timeout):
+        if reply.ok is not None:
+            body: dict[str, Any] = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
+            return body
+    raise TimeoutError(f"no configuration from {service}")
+
+
 def status_of(session: Any, rig: str, service: str, timeout: float = 1.0) -> dict[str, Any]:
     """Query one service's status (a msgpack map)."""
     for reply in session.get(f"rthm/{rig}/{messages.STATUS_PREFIX}/{service}", timeout=timeout):
@@ -626,4 +681,5 @@ def status_of(session: Any, rig: str, service: str, timeout: float = 1.0) -> dic
     raise TimeoutError(f"no status from {service}")
 
 
-__all__ = ["Deployment", "Launcher", "cmd_launch", "collect", "load_deployment", "status_of"]
+__all__ = ["Deployment", "Launcher", "cmd_launch", "collect", "config_of", "load_deployment",
+           "status_of"]

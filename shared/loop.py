@@ -19,7 +19,7 @@ from rthm.blocks.calibration import SensorCalibration
 from rthm.blocks.controller import ForceController, ForceControllerParams
 from rthm.blocks.horizon import HorizonEstimator
 from rthm.blocks.observers import BiasObserver, ForceObserver
-from rthm.blocks.predictor import polynomial_weights
+from rthm.blocks.predictor import polynomial_weights, predict_general
 from rthm.blocks.scaling import FroudeScale
 from rthm.blocks.substructure import mass_spring_damper, msd_coefficients
 from rthm.config import Config
@@ -151,9 +151,26 @@ class Estimation:
         )
         self.latency_state = self.latency_filter.initial_state()
         self.history = np.zeros(self.samples)
+        self.times = np.zeros(self.samples)
+        self.period = T
+        self.degree = c.predictor.degree
+        self.irregular = 0  # predictions made on the actual, uneven sample times
         self.count = 0
         self.f_state: float | None = None
         self.b_state: float | None = None
+
+    def _predict(self, horizon: float) -> float:
+        """The wheel angle ``horizon`` after the newest sample (9.6): the fixed weights when
+        the window is on the period grid; a fit on the actual sample times when it is not (a
+        sample taken late or skipped by a stalled host), which the fixed weights would read
+        as evenly spaced and extrapolate wildly."""
+        steps = np.diff(self.times)
+        if self.samples < 2 or np.all(np.abs(steps - self.period) <= 1e-4 * self.period):
+            return float(self.weights(horizon) @ self.history)
+        if not np.all(steps > 0):
+            return float(self.history[-1])  # times out of order: no extrapolation at all
+        self.irregular += 1
+        return predict_general(self.times, self.history, self.times[-1] + horizon, self.degree)
 
     def update_latency(self, latency: float) -> float:
         self.latency_state, smoothed = self.latency_filter.step(self.latency_state, latency)
@@ -182,12 +199,14 @@ class Estimation:
         )
         self.history[:-1] = self.history[1:]
         self.history[-1] = theta_w
+        self.times[:-1] = self.times[1:]
+        self.times[-1] = m.t
         self.count += 1
         h = self.horizon
         h_sub = h + (self.latency_state.latency if self.adaptive else self.fixed_latency)
         warm = self.count >= self.samples
-        theta_pred = float(self.weights(h) @ self.history) if warm and h > 0 else theta_w
-        theta_sub = float(self.weights(h_sub) @ self.history) if warm and h_sub > 0 else theta_w
+        theta_pred = self._predict(h) if warm and h > 0 else theta_w
+        theta_sub = self._predict(h_sub) if warm and h_sub > 0 else theta_w
         return Estimate(
             t=m.t, theta_w=theta_w, theta_w_pred=theta_pred, x_P_hat=self.x_ref + self.r * theta_w,
             x_pred=self.x_ref + self.r * theta_sub, force_hat=force_hat,
@@ -261,7 +280,9 @@ class ReferenceBuffer:
     uses, for the state at ``t_k``, the reference for ``t_k − n·T``, where ``n`` is the
     smallest whole number of periods that covers the median round trip plus ``margin`` (0 when
     the reference comes back within the same tick, as in a co-located MIL run); it goes down
-    again only when one period fewer covers it with ``hysteresis`` periods to spare. A steady age
+    again only when one period fewer covers it with ``hysteresis`` seconds more to spare (a
+    quarter period was tried: a 55 ms round trip that once rose past 58 ms then kept an age of
+    80 ms instead of 60 ms for the rest of the run). A steady age
     is what the substructure's horizon (horizon + age) can compensate; taking whichever
     reference happens to be newest would switch between ages from tick to tick.
 
@@ -269,24 +290,23 @@ class ReferenceBuffer:
     period grid, or one late reference, would otherwise make the age jump by a period, and a
     force step of a period's worth of change excites the lightly damped physical mode. So the
     force is interpolated linearly between the references either side of ``t_k − n·T`` and,
-    when the reference for it is late, extrapolated by a straight line through the newest
-    ``fit`` references for up to ``extrapolate`` periods; beyond that the newest one is held
-    (its age then grows, and the staleness limit of the actuation takes over). On the force
-    references of a distributed Case I run, the line through the newest two missed the late
-    reference by 0.8/1.5/2.6 mN (RMS) at 1/2/3 periods late, holding by 29/56/84 mN; lines
-    through 3, 4 or 6 references missed by more.
+    when the reference for it is late, extrapolated by the straight line through the newest
+    reference and the newest one at least half a period older, for up to ``extrapolate``
+    periods; beyond that the line's value there is held (its age then grows, and the
+    staleness limit of the actuation takes over). On the force references of a distributed
+    Case I run, the line through the newest two missed the late reference by 0.8/1.5/2.6 mN
+    (RMS) at 1/2/3 periods late, holding the newest by 29/56/84 mN; least-squares lines
+    through the newest 3, 4 or 6 missed by more.
     """
 
     def __init__(self, period: float, *, window: int = 25, margin: float = 0.002,
-                 capacity: int = 256, extrapolate: int = 5, fit: int = 2,
-                 hysteresis: float = 0.25) -> None:
+                 capacity: int = 256, extrapolate: int = 5, hysteresis: float = 0.002) -> None:
         self.period = period
         self.hysteresis = hysteresis
         self.margin = margin
         self.capacity = capacity
         self.window = window
         self.extrapolate = extrapolate
-        self.fit = fit
         self.refs: list[tuple[float, float, float, Any]] = []  # (t_echo, arrival, force, extra)
         self.round_trips: list[float] = []
         self.periods = 0
@@ -306,9 +326,9 @@ class ReferenceBuffer:
             self.periods = 0
             return
         need = math.ceil((median + self.margin) / self.period)
-        # up at once (the reference would not be there); down only with a quarter period to
+        # up at once (the reference would not be there); down only with ``hysteresis`` to
         # spare, so a median hovering at a period boundary does not flip the age to and fro
-        spare = math.ceil((median + self.margin + self.hysteresis * self.period) / self.period)
+        spare = math.ceil((median + self.margin + self.hysteresis) / self.period)
         if need > self.periods:
             self.periods = need
         elif spare < self.periods:
@@ -330,14 +350,19 @@ class ReferenceBuffer:
         newest = refs[-1]
         if target > newest[0] + eps:
             late = target - newest[0]
-            if late > self.extrapolate * self.period + eps or len(refs) < 2:
+            # the slope over at least half a period: echoes a frame apart (a stalled rig)
+            # would turn a few millinewtons of noise into newtons
+            base = next((r for r in reversed(refs[:-1])
+                         if r[0] <= newest[0] - 0.5 * self.period + eps), None)
+            if base is None:
                 return self._pick("held", newest[0], newest[2], newest[3])
-            pts = refs[-self.fit:]
-            ts = np.array([r[0] for r in pts]) - newest[0]
-            fs = np.array([r[2] for r in pts])
-            slope, intercept = np.polyfit(ts, fs, 1)
-            return self._pick("extrapolated", target, float(intercept + slope * late),
-                              newest[3])
+            slope = (newest[2] - base[2]) / (newest[0] - base[0])
+            limit = self.extrapolate * self.period
+            if late > limit + eps:
+                # beyond the limit the line's end is held (no step back to the newest)
+                return self._pick("held", newest[0] + limit, newest[2] + slope * limit,
+                                  newest[3])
+            return self._pick("extrapolated", target, newest[2] + slope * late, newest[3])
         for i in range(len(refs) - 1, -1, -1):
             t0, _, f0, x0 = refs[i]
             if t0 <= target + eps:

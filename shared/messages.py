@@ -128,6 +128,7 @@ STREAMS: dict[str, Stream] = {
 
 HEALTH_PREFIX = "health"  # liveliness tokens rthm/<rig>/health/<service>
 STATUS_PREFIX = "status"  # queryables rthm/<rig>/status/<service>
+CONFIG_PREFIX = "config"  # queryables rthm/<rig>/config/<service>
 
 
 def stream_of(key: str) -> str:
@@ -342,7 +343,9 @@ def documentation() -> str:
         "",
         "Liveliness: every service declares the token `rthm/<rig>/health/<service>`; its status",
         "(state, rates, counters, latency) answers a query on `rthm/<rig>/status/<service>` as a",
-        "msgpack map.",
+        "msgpack map, and the configuration it runs with (`service`: its name, `settings`: the",
+        "`[service]` and `[zenoh]` tables, `config`: the resolved case configuration, the tables",
+        "of docs/configuration.md) a query on `rthm/<rig>/config/<service>`.",
         "",
     ]
     for s in STREAMS.values():

@@ -9,7 +9,7 @@ import subprocess
 import sys
 import threading
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import pytest
 
@@ -64,14 +64,29 @@ def test_bad_groups_are_named(tmp_path: Path, services: str, error: str) -> None
 
 
 def test_settings_tables_reach_the_services_under_the_command_line(tmp_path: Path) -> None:
+    """Later wins: deployment "*", deployment NAME, command line "*", command line NAME; the
+    service file the launcher writes holds the result."""
+    import tomllib
+
+    from rthm.launch import _service_file
+
     path = write(tmp_path, HEAD + '[hosts.local]\nservices = ["rig", "sensing", "estimation", '
                  '"substructure", "actuation", "logger"]\n'
                  '[settings.actuation]\nstaleness = 0.3\npriority = 40\n'
-                 '[settings."*"]\nstop_timeout = 4.0\n')
+                 '[settings."*"]\nstop_timeout = 4.0\npriority = 0\nstaleness = 0.5\n')
     dep = load_deployment(path)
-    merged = service_settings(dep, {"actuation": {"priority": 10}})
-    assert merged["actuation"] == {"staleness": 0.3, "priority": 10}
-    assert merged["*"] == {"stop_timeout": 4.0}
+    merged = service_settings(dep, {"actuation": {"priority": 10}, "*": {"safe_hold": 0.4},
+                                    "sensing": {"staleness": 0.1}})
+    assert merged["actuation"] == {"stop_timeout": 4.0, "priority": 10, "staleness": 0.3,
+                                   "safe_hold": 0.4}
+    assert merged["sensing"] == {"stop_timeout": 4.0, "priority": 0, "staleness": 0.1,
+                                 "safe_hold": 0.4}
+    assert merged["logger"]["staleness"] == 0.5
+    config = resolve("hybrid_case1")[1]
+    written = _service_file(tmp_path, "actuation", dep, dep.hosts["local"], config, 12.5,
+                            merged)
+    service = tomllib.loads(written.read_text())["service"]
+    assert (service["priority"], service["staleness"], service["epoch"]) == (10, 0.3, 12.5)
 
 
 @pytest.mark.parametrize("table, error", [
@@ -79,6 +94,7 @@ def test_settings_tables_reach_the_services_under_the_command_line(tmp_path: Pat
     ("[settings.actuation]\npriority = 120\n", "priority must be an integer 0-99"),
     ("[settings.actuation]\nstaleness = \"soon\"\n", "staleness must be float"),
     ("[settings.sensing]\nprioritty = 5\n", "unknown key service.prioritty"),
+    ("[settings.sensing]\nepoch = 5.0\n", "sensing.epoch is set by the launcher"),
 ])
 def test_bad_settings_fail_before_anything_starts(tmp_path: Path, table: str,
                                                   error: str) -> None:
@@ -187,20 +203,45 @@ def test_members_talk_in_process_once_per_message_and_end_by_themselves() -> Non
     assert consumer.states.received == 200 and consumer.states.gaps == 0
 
 
-def test_a_failing_member_ends_the_group_with_code_1() -> None:
+class Patient(Service):
+    """Serves until stopped; records the order in which the group shuts its members down."""
+
+    name = "actuation"
+    shut: ClassVar[list[str]] = []
+
+    def setup(self) -> None:
+        self.loops = 0
+
+    def loop_once(self) -> bool:
+        self.loops += 1
+        self.stop.wait(0.01)
+        return True
+
+    def make_safe(self) -> None:
+        Patient.shut.append(self.name)
+
+
+def test_a_failing_member_ends_the_group_with_code_1_and_the_actuation_goes_first() -> None:
     _, cfg = resolve("hybrid_case1")
     s = settings()
-    consumer, failing = Consumer(s, cfg), Failing(s, cfg)
-    consumer.idle = -10**9  # would wait forever without the failure
 
-    class Patient(Consumer):
-        def loop_once(self) -> bool:
-            self.stop.wait(0.01)
-            return True
+    class Logger(Patient):
+        name = "logger"
 
-    patient = Patient(s, cfg)
-    assert in_thread([patient, failing])["code"] == 1
-    assert failing.loops == 20 and patient.stop.is_set()
+    Patient.shut = []
+    patient, failing, logger = Patient(s, cfg), Failing(s, cfg), Logger(s, cfg)
+    assert in_thread([logger, failing, patient])["code"] == 1
+    assert failing.loops == 20
+    assert patient.loops < 200  # it served until the failure, not forever
+    assert Patient.shut == ["actuation", "logger"]  # SAFETY_ORDER, whatever the given order
+
+
+def test_members_of_one_process_must_share_rig_and_zenoh() -> None:
+    _, cfg = resolve("hybrid_case1")
+    a = settings()
+    b = ServiceSettings(rig=a.rig + "x", zenoh=a.zenoh)
+    with pytest.raises(ValueError, match=r"same service\.rig and \[zenoh\]"):
+        run_group([Producer(a, cfg), Consumer(b, cfg)])
 
 
 # -- the whole loop --------------------------------------------------------------------------
@@ -226,3 +267,8 @@ def test_case_one_runs_with_the_rig_side_loop_in_one_process(tmp_path: Path) -> 
     assert kpis["all_finite"]
     assert kpis["x_P_nrmse"] < 0.05
     assert kpis["command_delay"]["median"] < 0.02
+    from rthm.logtools import read_log
+
+    streams = read_log(sorted((out / "log").glob("*.mcap")))
+    enabled = streams[f"rthm/rigside{port}/motor_cmd"].fields["enabled"]
+    assert enabled[-1] == 0 and max(enabled) == 1  # it ran, and its last word was a disable

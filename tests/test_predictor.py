@@ -1,5 +1,7 @@
 """Polynomial predictor (9.6) against independent numpy.polyfit extrapolation and closed forms."""
 
+from typing import Any
+
 import numpy as np
 import pytest
 
@@ -187,3 +189,41 @@ def test_general_validation() -> None:
         PolynomialPredictor(degree=1, samples=2, horizon=0.0, dt=DT).predict([])
     with pytest.raises(ValueError, match=r"predictor\.samples"):
         SampleHistory(0)
+
+
+def test_estimation_predicts_on_the_actual_times_when_a_sample_is_late_or_missing() -> None:
+    """A stalled host: one sample 8 ms late, the next one skipped. A cubic wheel motion is
+    then still predicted exactly (degree-3 fit of a cubic) on both paths; the fixed weights,
+    which take the samples as evenly spaced, would miss it by far."""
+    from rthm.cases import resolve
+    from rthm.loop import Estimation, Measurement
+
+    _, cfg = resolve("hybrid_case1", ["observer.bias_enabled=false"])
+    T = cfg.loop.period
+
+    def theta(t: float) -> float:
+        return 0.3 * t - 0.8 * t**2 + 0.5 * t**3
+
+    def feed(est: Estimation, t: float) -> Any:
+        return est.step(Measurement(t=t, theta_e=theta(t), x_us=0.24, force_meas=5.0,
+                                    theta_M=0.7))
+
+    est = Estimation(cfg, x_ref=0.24)
+    for k in range(12):
+        feed(est, k * T)
+    assert est.irregular == 0
+    feed(est, 12 * T + 0.008)  # late
+    e = feed(est, 14 * T)  # 13·T skipped
+    h, last = e.horizon, 14 * T
+    assert est.irregular == 4  # two steps, both paths
+    assert e.theta_w_pred == pytest.approx(theta(last + h), abs=1e-12)
+    assert e.x_pred == pytest.approx(0.24 + cfg.rig.r * theta(last + e.horizon_sub), abs=1e-12)
+    uniform = float(polynomial_weights(cfg.predictor.degree, cfg.predictor.samples, h, T)
+                    @ est.history)
+    assert abs(uniform - theta(last + h)) > 1e-4  # 1000× the fit's error and more
+    regular = Estimation(cfg, x_ref=0.24)
+    for k in range(30):  # on the grid: the fixed weights, bit for bit
+        e = feed(regular, k * T)
+    assert regular.irregular == 0
+    assert e.theta_w_pred == float(polynomial_weights(
+        cfg.predictor.degree, cfg.predictor.samples, h, T) @ regular.history)

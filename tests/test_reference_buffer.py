@@ -75,7 +75,7 @@ def test_a_late_reference_is_extrapolated_not_held(late: int) -> None:
     assert np.sqrt(np.mean(np.square(errors))) < 0.2 * np.sqrt(np.mean(np.square(held)))
 
 
-def test_a_line_is_extrapolated_exactly_and_a_long_gap_holds_the_newest() -> None:
+def test_a_line_is_extrapolated_exactly_and_held_at_its_end_past_the_limit() -> None:
     buf = ReferenceBuffer(T, margin=0.002)
     for k in range(30):
         buf.add(k * T, k * T + 0.01, 1.0 + 3.0 * k * T)
@@ -83,10 +83,37 @@ def test_a_line_is_extrapolated_exactly_and_a_long_gap_holds_the_newest() -> Non
     ref = buf.at(31 * T)  # target 30·T: one period beyond the newest
     assert ref is not None and ref.kind == "extrapolated"
     assert ref.force == pytest.approx(1.0 + 3.0 * 30 * T, rel=1e-12)
-    ref = buf.at(29 * T + 7 * T)  # six periods beyond: past `extrapolate` (5)
-    assert ref is not None and ref.kind == "held"
-    assert ref.t_echo == pytest.approx(29 * T) and ref.force == pytest.approx(1.0 + 3.0 * 29 * T)
-    assert buf.counts == {"exact": 0, "interpolated": 0, "extrapolated": 1, "held": 1}
+    at_limit = buf.at(29 * T + 6 * T)  # five periods beyond: the limit
+    assert at_limit is not None and at_limit.kind == "extrapolated"
+    for beyond in (6.5, 7, 20):  # past it: the line's value at the limit, no step back
+        ref = buf.at(29 * T + (beyond + 1) * T)
+        assert ref is not None and ref.kind == "held"
+        assert ref.t_echo == pytest.approx(34 * T)
+        assert ref.force == pytest.approx(at_limit.force, rel=1e-12)
+        assert ref.force == pytest.approx(1.0 + 3.0 * 34 * T, rel=1e-12)
+    assert buf.counts == {"exact": 0, "interpolated": 0, "extrapolated": 2, "held": 3}
+
+
+def test_the_slope_is_never_taken_over_echoes_closer_than_half_a_period() -> None:
+    """A stalled rig can deliver echoes one 4 ms frame (or less) apart; the line then goes
+    through the newest and the newest at least T/2 older, so noise between close echoes is
+    not amplified by (late / spacing)."""
+    buf = ReferenceBuffer(T, margin=0.002)
+    for k in range(10):
+        buf.add(k * T, k * T + 0.01, 2.0)  # a steady 2 N
+    buf.add(9 * T + 0.004, 9 * T + 0.014, 2.05)  # 50 mN of noise, 4 ms later
+    buf.add(9 * T + 0.004 + 1e-12, 9 * T + 0.015, 1.95)  # and 1e-12 s after that
+    ref = buf.at(9 * T + 0.004 + 4 * T)  # three periods late
+    assert ref is not None and ref.kind == "extrapolated"
+    # the line's base is at least T/2 older than the newest: |slope| <= 0.05 N / (T/2); over
+    # the newest two echoes (1e-12 s apart) it would have been 5e10 N/s
+    assert abs(ref.force - 1.95) <= 0.05 / (T / 2) * 3 * T + 1e-12
+    assert abs(ref.force - 2.0) < 0.5
+    lonely = ReferenceBuffer(T)
+    lonely.add(1.0, 1.01, 3.0)
+    lonely.add(1.001, 1.011, 3.5)  # no reference half a period older: hold the newest
+    ref = lonely.at(1.001 + 2 * T)
+    assert ref is not None and (ref.kind, ref.force) == ("held", 3.5)
 
 
 def test_before_any_reference_there_is_none_and_old_states_get_the_oldest() -> None:
@@ -103,14 +130,18 @@ def test_before_any_reference_there_is_none_and_old_states_get_the_oldest() -> N
 
 def test_a_median_at_a_period_boundary_does_not_flip_the_age() -> None:
     """Round trips alternating 17 and 19 ms (+2 ms margin: 19–21 ms) would switch the age
-    between one and two periods; once up at two it stays until one period has 5 ms spare."""
+    between one and two periods; once up at two it stays until one period covers the median
+    plus margin with 2 ms more to spare."""
     buf = ReferenceBuffer(T, window=5)
     for k in range(40):
         buf.add(k * T, k * T + (0.019 if k % 2 else 0.017), 1.0)
         if k >= 1:
             assert buf.periods == 2, k
-    for k in range(40, 50):  # the link gets faster: 11 ms + 2 ms leaves 7 ms of spare
-        buf.add(k * T, k * T + 0.011, 1.0)
+    for k in range(40, 50):  # 16.5 ms + 2 ms margin + 2 ms: not yet
+        buf.add(k * T, k * T + 0.0165, 1.0)
+    assert buf.periods == 2
+    for k in range(50, 60):  # 15.5 ms + 2 ms + 2 ms = 19.5 ms: one period covers it
+        buf.add(k * T, k * T + 0.0155, 1.0)
     assert buf.periods == 1
 
 

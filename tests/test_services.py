@@ -100,3 +100,109 @@ def test_launch_names_a_service_that_never_appears(tmp_path: Path) -> None:
     )
     assert done.returncode != 0
     assert "never appeared: substructure" in done.stderr
+
+
+def test_a_second_signal_to_the_actuation_still_ends_with_a_disable(tmp_path: Path) -> None:
+    """SIGTERM starts the safe hold (0.5 s of minimum tension, then disable); a second SIGTERM
+    during that hold forces the process out at once, but its last motor command is a
+    disable, published before it goes."""
+    import threading
+
+    import zenoh
+
+    from rthm import messages
+    from rthm.bus import ZenohSettings
+
+    port = free_port()
+    rig = f"hurry{port}"
+    path = service_file(tmp_path, {"rig": rig, "stop_timeout": 3.0, "safe_hold": 0.5}, {
+        "mode": "peer", "listen": [f"tcp/127.0.0.1:{port}"],
+    })
+    zs = ZenohSettings(mode="peer", connect=(f"tcp/127.0.0.1:{port}",))
+    commands: list[dict[str, object]] = []
+    stop = threading.Event()
+    proc = subprocess.Popen([sys.executable, "-m", "rthm.services.actuation", "--config",
+                             str(path)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    time.sleep(1.0)  # its session listens before ours connects
+    try:
+        with zenoh.open(zs.zenoh_config()) as session:
+            sub = session.declare_subscriber(
+                f"rthm/{rig}/motor_cmd",
+                lambda s: commands.append(messages.decode("motor_cmd", s.payload.to_bytes())))
+            predicted = session.declare_publisher(f"rthm/{rig}/predicted")
+            control = session.declare_publisher(f"rthm/{rig}/control")
+
+            def feed() -> None:
+                k = 0
+                while not stop.wait(0.02):
+                    predicted.put(messages.encode(
+                        "predicted", seq=k, t=0.02 * k, theta_w=0.0, theta_w_pred=0.0,
+                        x_P_hat=0.24, x_pred=0.24, force_hat=4.9, force_meas=4.9, theta_M=0.7,
+                        horizon=0.046, horizon_sub=0.046))
+                    k += 1
+
+            feeder = threading.Thread(target=feed, daemon=True)
+            feeder.start()
+            deadline = time.monotonic() + 20.0
+            while not any(c["enabled"] for c in commands) and time.monotonic() < deadline:
+                control.put(messages.encode("control", seq=0, t=0.0, command="arm"))
+                time.sleep(0.3)
+            assert any(c["enabled"] for c in commands), proc.stderr.read() if proc.poll() else ""
+            proc.send_signal(signal.SIGTERM)
+            time.sleep(0.1)  # inside the 0.5 s hold
+            assert commands[-1]["enabled"]
+            sent = time.monotonic()
+            proc.send_signal(signal.SIGTERM)
+            code = proc.wait(timeout=10)
+            took = time.monotonic() - sent
+            time.sleep(0.3)  # the last message's way here
+            stop.set()
+            feeder.join()
+            sub.undeclare()
+    finally:
+        stop.set()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert code == 128 + signal.SIGTERM
+    assert took < 0.4  # not the rest of the hold
+    assert commands[-1]["enabled"] is False
+    assert commands[-1]["state"] == "stopped"
+
+
+def test_launch_refuses_hosts_that_run_another_configuration(tmp_path: Path) -> None:
+    """The model host's launcher got another --set: the orchestrator queries every service's
+    configuration before arming, names the service and the first key that differs, and stops
+    there (it never sends arm)."""
+    port = free_port()
+    dep = tmp_path / "dep.toml"
+    dep.write_text(
+        f'[deployment]\nrig = "cfg{port}"\norchestrator = "rig"\n[zenoh]\nmode = "peer"\n'
+        f'hub = "tcp/127.0.0.1:{port}"\n'
+        '[hosts.rig]\nservices = ["rig", "sensing", "estimation", "actuation", "logger"]\n'
+        '[hosts.model]\nservices = ["substructure"]\n'
+    )
+    common = [sys.executable, "-m", "rthm.cli", "launch", str(dep), "--case", "hybrid_case1",
+              "--duration", "5", "--startup", "12"]
+    rig = subprocess.Popen([*common, "--host", "rig", "--out", str(tmp_path / "rig")],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    model = subprocess.Popen([*common, "--host", "model", "--out", str(tmp_path / "model"),
+                              "--set", "substructure.zeta_N=0.05"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        _, err = rig.communicate(timeout=90)
+    finally:
+        for p in (rig, model):
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+                try:
+                    p.wait(15)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
+    assert rig.returncode != 0
+    assert "service substructure runs another configuration (substructure.zeta_N = 0.05 " \
+           "there" in err, err[-2000:]
+    log = (tmp_path / "rig" / "logs" / "actuation.log")
+    assert "Traceback" not in log.read_text()
