@@ -279,10 +279,10 @@ class Children:
                 rc = self.procs[self.hosts.get(name, name)].poll()
                 if rc is not None:
                     raise RuntimeError(f"bench child {name} exited ({rc}) before it was ready:"
-                                       f"\n{self.tail(name)}")
+                                       f"\n{self.tail(self.hosts.get(name, name))}")
                 if time.monotonic() > deadline:
                     raise RuntimeError(f"bench child {name} not ready within {timeout:g} s:"
-                                       f"\n{self.tail(name)}")
+                                       f"\n{self.tail(self.hosts.get(name, name))}")
                 time.sleep(0.02)
 
     def wait_exit(self, name: str, timeout: float) -> None:
@@ -324,7 +324,8 @@ class Children:
                                f"{self.procs[proc].poll()}):\n{self.tail(proc)}")
         data: dict[str, Any] = json.loads(path.read_text())
         if data.get("error"):
-            raise RuntimeError(f"bench child {name}: {data['error']}\n{self.tail(name)}")
+            raise RuntimeError(f"bench child {name}: {data['error']}\n"
+                               f"{self.tail(self.hosts.get(name, name))}")
         return data
 
     def close(self) -> None:

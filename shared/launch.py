@@ -347,7 +347,11 @@ class Launcher:
                 f"rthm/{self.dep.rig}/{messages.HEALTH_PREFIX}/*", self._on_liveliness,
                 history=True,
             )
-            stream_sub = session.declare_subscriber(f"rthm/{self.dep.rig}/*", self._on_stream)
+            # only the streams the launcher reads: on the orchestrator this session is the
+            # router, and every Python callback here holds up the routing of that message
+            stream_subs = [session.declare_subscriber(messages.STREAMS[s].key(self.dep.rig),
+                                                      self._on_stream)
+                           for s in ("latency", "motor_cmd", "control")]
             control = session.declare_publisher(
                 messages.STREAMS["control"].key(self.dep.rig),
                 congestion_control=zenoh.CongestionControl.BLOCK, express=True,
@@ -386,7 +390,8 @@ class Launcher:
                 if self.status_line:
                     sys.stderr.write("\n")
                 token_sub.undeclare()
-                stream_sub.undeclare()
+                for sub in stream_subs:
+                    sub.undeclare()
                 control.undeclare()
         return code
 

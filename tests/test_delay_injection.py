@@ -47,6 +47,15 @@ RUN_SCATTER = 0.001  # s: round-trip difference allowed between separate runs
 STEP_AT = 2.0
 
 
+def _fifo_allowed(priority: int) -> bool:
+    from rthm.bench_latency import fifo_allowed
+
+    return fifo_allowed(priority)
+
+
+PRIORITY = 20 if _fifo_allowed(20) else 0  # SCHED_FIFO where the system grants it
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -157,6 +166,11 @@ def run_case(tmp: Path, tag: str, delay: float, *, fixed: float | None = None,
         if fixed is not None:
             common += ["--set", f"predictor.fixed_latency={fixed!r}"]
         sets = ["--service-set", "estimation.fixed_horizon=true"] if fixed is not None else []
+        if PRIORITY:
+            # the rig-side loop at a real-time priority: a stalled host (the logger's fsync,
+            # the other tests' leftovers) otherwise jolts the 0.52 Hz mode now and then
+            sets += [a for s in ("rig", "sensing", "estimation", "actuation")
+                     for a in ("--service-set", f"{s}.priority={PRIORITY}")]
         rig = subprocess.Popen([*RTHM, "launch", str(dep), "--host", "rig", "--out",
                                 str(out_rig), *common, *sets],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
