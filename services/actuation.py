@@ -21,6 +21,8 @@ from rthm.blocks.horizon import HorizonEstimator
 from rthm.bus import Service, main_for
 from rthm.loop import Actuation, Estimate, ReferenceBuffer, initial_tension
 
+LAST_WORDS_GRACE = 0.2  # s between the forced disable and the forced exit
+
 
 class ActuationService(Service):
     name = "actuation"
@@ -187,6 +189,9 @@ class ActuationService(Service):
         if not (math.isfinite(self.command) and abs(self.command) < 1e6):
             self.command = self.est.theta_M
         self._publish_command(self.est.t)
+        # put() only queues the message: give Zenoh's transmit thread a moment to send it
+        # before the process is forced out (without this the disable was lost now and then)
+        time.sleep(LAST_WORDS_GRACE)
 
     def status(self) -> dict[str, object]:
         return {"reason": getattr(self, "reason", ""),

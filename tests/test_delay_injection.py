@@ -5,7 +5,7 @@ is the Zenoh router with rig, sensing, estimation, actuation and logger as its c
 model host's substructure (and its launcher) reach the router only through a
 :class:`rthm.delayproxy.DelayProxy` in this process. Six runs of 34 s with 0, 10 and 25 ms
 each way (25 ms four times: adaptive and fixed horizon, twice), the step at ``STEP_AT``, and
-one of 21 s whose delay is stepped 0 → 10 → 25 ms at run time. Checked: the force
+one of 28 s whose delay is stepped 0 → 10 → 25 ms at run time. Checked: the force
 reference's round trip grows by twice the injected delay, the substructure's horizon settles
 at ``horizon + age``, and at 25 ms the adaptive horizon against the one fixed at its
 zero-injection value. The figures are printed (``pytest -s``) and written to
@@ -39,6 +39,10 @@ DURATION = 34.0  # s of rig time per run
 STARTUP = 12.0  # s the services get before rig time 0
 DELAYS = (0.0, 0.010, 0.025)  # s each way
 STEP = 7.0  # s per delay in the run whose delay is stepped at run time
+# s of the stepped run's first block (no added delay): the software part of the round trip
+# settles over a run's first ~10 s (seen: 7.5 ms in its first second, 6.5 ms at 6 s, 5.5-6 ms
+# later), so the reference block starts after that
+FIRST_BLOCK = 14.0
 RUN_SCATTER = 0.001  # s: round-trip difference allowed between separate runs
 # s: Case I's 3 N step comes at this rig time, not at t = 0 as in (13.1)-(13.2). A step at the
 # first sample cannot be brought forward by any horizon (the numerical model cannot act before
@@ -201,11 +205,16 @@ def run_case(tmp: Path, tag: str, delay: float, *, fixed: float | None = None,
     return Run(delay, fixed is not None, kpis, series, time.monotonic() - t0, bytes_moved, late)
 
 
+def step_starts() -> list[float]:
+    """Rig times at which the stepped run switches to each of DELAYS [s]."""
+    return [0.0] + [FIRST_BLOCK + i * STEP for i in range(len(DELAYS) - 1)]
+
+
 def step_medians(run: Run) -> list[float]:
     """Median round trip over the last 5 s of each block of the stepped run [s]."""
     t, lat = run.series["t"], run.series["latency"]
-    return [float(np.median(lat[(t >= (i + 1) * STEP - 5.0) & (t < (i + 1) * STEP)]))
-            for i in range(len(DELAYS))]
+    ends = [*step_starts()[1:], FIRST_BLOCK + (len(DELAYS) - 1) * STEP]
+    return [float(np.median(lat[(t >= end - 5.0) & (t < end)])) for end in ends]
 
 
 @pytest.fixture(scope="module")
@@ -218,8 +227,9 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Run]:
     # a second adaptive/fixed pair: single wall-clock runs scatter by ~20 % in x_P NRMSE
     results["0.025_b"] = run_case(tmp, "d25_b", 0.025)
     results["0.025_fixed_b"] = run_case(tmp, "d25_fixed_b", 0.025, fixed=zero_age)
-    results["steps"] = run_case(tmp, "steps", 0.0, duration=STEP * len(DELAYS),
-                                schedule=tuple((i * STEP, d) for i, d in enumerate(DELAYS)))
+    results["steps"] = run_case(tmp, "steps", 0.0,
+                                duration=FIRST_BLOCK + STEP * (len(DELAYS) - 1),
+                                schedule=tuple(zip(step_starts(), DELAYS, strict=True)))
     base = results["0"].kpis["latency"]["median"]
     figures: dict[str, Any] = {"duration": DURATION, "runs": [], "steps": []}
     print("\ninjected  fixed  round trip  extra    age   horizon_sub(end)  x_P NRMSE  "
@@ -245,7 +255,7 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Run]:
               f"{r.kpis['x_P_nrmse']:13.4f}  {1e3 * r.proxy_late['median']:7.2f} ms  "
               f"{r.wall:4.0f} s")
     steps = step_medians(results["steps"])
-    print(f"one run, delay stepped every {STEP:g} s (median of each block's last 5 s):")
+    print(f"one run, delay stepped at {step_starts()} s (median of each block's last 5 s):")
     for d, m in zip(DELAYS, steps, strict=True):
         figures["steps"].append({"injected_each_way": d, "round_trip_median": m,
                                  "extra_round_trip": m - steps[0]})
