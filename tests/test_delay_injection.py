@@ -5,7 +5,7 @@ is the Zenoh router with rig, sensing, estimation, actuation and logger as its c
 model host's substructure (and its launcher) reach the router only through a
 :class:`rthm.delayproxy.DelayProxy` in this process. Six runs of 34 s with 0, 10 and 25 ms
 each way (25 ms four times: adaptive and fixed horizon, twice), the step at ``STEP_AT``, and
-one of 28 s whose delay is stepped 0 → 10 → 25 ms at run time. Checked: the force
+one of 34 s whose delay is stepped 0 → 10 → 25 ms at run time. Checked: the force
 reference's round trip grows by twice the injected delay, the substructure's horizon settles
 at ``horizon + age``, and at 25 ms the adaptive horizon against the one fixed at its
 zero-injection value. The figures are printed (``pytest -s``) and written to
@@ -38,12 +38,16 @@ RTHM = [sys.executable, "-m", "rthm.cli"]
 DURATION = 34.0  # s of rig time per run
 STARTUP = 12.0  # s the services get before rig time 0
 DELAYS = (0.0, 0.010, 0.025)  # s each way
-STEP = 7.0  # s per delay in the run whose delay is stepped at run time
+STEP = 10.0  # s per delay in the run whose delay is stepped at run time
+WINDOW = 8.0  # s: each block's round trip is the median of its last WINDOW seconds
 # s of the stepped run's first block (no added delay): the software part of the round trip
 # settles over a run's first ~10 s (seen: 7.5 ms in its first second, 6.5 ms at 6 s, 5.5-6 ms
 # later), so the reference block starts after that
 FIRST_BLOCK = 14.0
-RUN_SCATTER = 0.001  # s: round-trip difference allowed between separate runs
+# s: round-trip difference allowed between separate runs. The software part of the round trip
+# (5-7 ms here) wanders by about ±1 ms over seconds and differs by up to ~1.5 ms from one run
+# to the next on this 2-core host; within one run it is common to all blocks.
+RUN_SCATTER = 0.002
 # s: Case I's 3 N step comes at this rig time, not at t = 0 as in (13.1)-(13.2). A step at the
 # first sample cannot be brought forward by any horizon (the numerical model cannot act before
 # the test starts), so its effect on the rig would lag by the whole loop delay whatever the
@@ -211,10 +215,10 @@ def step_starts() -> list[float]:
 
 
 def step_medians(run: Run) -> list[float]:
-    """Median round trip over the last 5 s of each block of the stepped run [s]."""
+    """Median round trip over the last WINDOW seconds of each block of the stepped run [s]."""
     t, lat = run.series["t"], run.series["latency"]
     ends = [*step_starts()[1:], FIRST_BLOCK + (len(DELAYS) - 1) * STEP]
-    return [float(np.median(lat[(t >= end - 5.0) & (t < end)])) for end in ends]
+    return [float(np.median(lat[(t >= end - WINDOW) & (t < end)])) for end in ends]
 
 
 @pytest.fixture(scope="module")
@@ -255,7 +259,8 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Run]:
               f"{r.kpis['x_P_nrmse']:13.4f}  {1e3 * r.proxy_late['median']:7.2f} ms  "
               f"{r.wall:4.0f} s")
     steps = step_medians(results["steps"])
-    print(f"one run, delay stepped at {step_starts()} s (median of each block's last 5 s):")
+    print(f"one run, delay stepped at {step_starts()} s (median of each block's last "
+          f"{WINDOW:g} s):")
     for d, m in zip(DELAYS, steps, strict=True):
         figures["steps"].append({"injected_each_way": d, "round_trip_median": m,
                                  "extra_round_trip": m - steps[0]})
@@ -269,9 +274,10 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Run]:
 
 @pytest.mark.parametrize("delay", DELAYS[1:])
 def test_round_trip_grows_by_twice_the_injected_delay(runs: dict[str, Run], delay: float) -> None:
-    """Within one run (delay stepped at run time) and across separate runs, to 1 ms. (Before
-    the sensing waited for the frame of its grid instant, samples taken one 4 ms frame early
-    added 4 ms steps to the round trip, and separate runs differed by 3–9 ms.)"""
+    """Within one run (delay stepped at run time) to 1 ms; across separate runs to
+    ``RUN_SCATTER``. (Before the sensing waited for the frame of its grid instant, samples
+    taken one 4 ms frame early added 4 ms steps to the round trip, and separate runs differed
+    by 3–9 ms.)"""
     steps = step_medians(runs["steps"])
     assert steps[DELAYS.index(delay)] - steps[0] == pytest.approx(2 * delay, abs=1e-3)
     base = runs["0"].kpis["latency"]["median"]
