@@ -186,8 +186,14 @@ def run_case(tmp: Path, tag: str, delay: float, *, fixed: float | None = None,
         try:
             # at once: the model launcher's client retries its connection for 5 s, and starting
             # both together leaves the whole start-up window to the services' imports
+            # the substructure too: on its own host it would not compete with the rig side
+            # for these 2 cores, and here that contention is largest with no added delay
+            # (the reply comes back while the rig side is busy), which made the measured
+            # extra round trip come out 0.3-1.3 ms short of twice the injected delay
+            model_sets = ["--service-set", f"substructure.priority={PRIORITY}"] if PRIORITY \
+                else []
             model = subprocess.Popen([*RTHM, "launch", str(dep), "--host", "model", "--out",
-                                      str(out_model), *common],
+                                      str(out_model), *common, *model_sets],
                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
             _, rig_err = rig.communicate(timeout=STARTUP + duration + 90.0)
             _, model_err = model.communicate(timeout=30.0)
