@@ -271,23 +271,20 @@ class Service:
         body.update(self.status())
         return msgpack.packb(body, use_bin_type=True, default=str)
 
-    def _on_query(self, query: Any) -> None:
-        try:
-            # reply on our own key: replies to a wildcard query are consolidated per key
-            query.reply(self._status_key, self._status_payload())
-        except Exception as exc:  # a failed reply must never kill the service
-            log.warning("status reply failed: %s", exc)
-
     def _config_payload(self) -> bytes:
         body = {"service": self.name, "settings": dataclasses.asdict(self.settings),
                 "config": self.config.to_dict()}
         return msgpack.packb(body, use_bin_type=True, default=str)
 
-    def _on_config_query(self, query: Any) -> None:
-        try:
-            query.reply(self._config_key, self._config_payload())
-        except Exception as exc:  # a failed reply must never kill the service
-            log.warning("config reply failed: %s", exc)
+    def _replier(self, key: str, payload: Callable[[], bytes]) -> Callable[[Any], None]:
+        """A queryable's callback answering with ``payload()`` on ``key``."""
+        def on_query(query: Any) -> None:
+            try:
+                # reply on our own key: replies to a wildcard query are consolidated per key
+                query.reply(key, payload())
+            except Exception as exc:  # a failed reply must never kill the service
+                log.warning("reply on %s failed: %s", key, exc)
+        return on_query
 
     def poll_control(self) -> None:
         version, msg = self.control.take(self._control_version)
@@ -316,10 +313,11 @@ class Service:
             f"rthm/{self.settings.rig}/{messages.HEALTH_PREFIX}/{self.name}"
         )
         self._status_key = f"rthm/{self.settings.rig}/{messages.STATUS_PREFIX}/{self.name}"
-        self._queryable = session.declare_queryable(self._status_key, self._on_query)
-        self._config_key = f"rthm/{self.settings.rig}/{messages.CONFIG_PREFIX}/{self.name}"
-        self._config_queryable = session.declare_queryable(self._config_key,
-                                                           self._on_config_query)
+        self._queryable = session.declare_queryable(
+            self._status_key, self._replier(self._status_key, self._status_payload))
+        config_key = f"rthm/{self.settings.rig}/{messages.CONFIG_PREFIX}/{self.name}"
+        self._config_queryable = session.declare_queryable(
+            config_key, self._replier(config_key, self._config_payload))
         self._subs.append(
             session.declare_subscriber(
                 self.key("control"), lambda s: self.control.put(s.payload.to_bytes())

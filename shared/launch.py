@@ -668,22 +668,24 @@ def _first_difference(a: Any, b: Any, key: str = "") -> tuple[str, Any, Any] | N
     return None if a == b else (key, a, b)
 
 
-def config_of(session: Any, rig: str, service: str, timeout: float = 1.0) -> dict[str, Any]:
-    """Query one service's configuration: {"service", "settings", "config"}."""
-    for reply in session.get(f"rthm/{rig}/{messages.CONFIG_PREFIX}/{service}", timeout=timeout):
+def _query(session: Any, key: str, what: str, timeout: float) -> dict[str, Any]:
+    for reply in session.get(key, timeout=timeout):
         if reply.ok is not None:
             body: dict[str, Any] = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
             return body
-    raise TimeoutError(f"no configuration from {service}")
+    raise TimeoutError(f"no {what}")
+
+
+def config_of(session: Any, rig: str, service: str, timeout: float = 1.0) -> dict[str, Any]:
+    """Query one service's configuration: {"service", "settings", "config"}."""
+    return _query(session, f"rthm/{rig}/{messages.CONFIG_PREFIX}/{service}",
+                  f"configuration from {service}", timeout)
 
 
 def status_of(session: Any, rig: str, service: str, timeout: float = 1.0) -> dict[str, Any]:
     """Query one service's status (a msgpack map)."""
-    for reply in session.get(f"rthm/{rig}/{messages.STATUS_PREFIX}/{service}", timeout=timeout):
-        if reply.ok is not None:
-            body: dict[str, Any] = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
-            return body
-    raise TimeoutError(f"no status from {service}")
+    return _query(session, f"rthm/{rig}/{messages.STATUS_PREFIX}/{service}",
+                  f"status from {service}", timeout)
 
 
 __all__ = ["Deployment", "Launcher", "cmd_launch", "collect", "config_of", "load_deployment",
