@@ -22,6 +22,7 @@ from rthm.bus import Service, main_for
 from rthm.loop import Actuation, Estimate, ReferenceBuffer, initial_tension
 
 LAST_WORDS_GRACE = 0.2  # s between the forced disable and the forced exit
+IDLE_WAKE = 0.01  # s: the longest the loop waits with no estimate (control, staleness)
 
 
 class ActuationService(Service):
@@ -32,7 +33,7 @@ class ActuationService(Service):
         c = self.config
         self.publisher("motor_cmd")
         self.publisher("latency")
-        self.inputs = self.subscribe("predicted")
+        self.inputs = self.subscribe("predicted", triggers=True)
         self.refs = self.subscribe("force_ref", history=256)
         self.buffer = ReferenceBuffer(c.loop.period, window=c.predictor.latency_window)
         self._version = 0
@@ -92,9 +93,24 @@ class ActuationService(Service):
         self.est_at = self.clock.now()
         return True
 
+    def wait(self) -> None:
+        """Until a new estimate, or the moment the newest estimate or reference goes stale
+        (so the safe state follows within a period of the limit even when nothing arrives),
+        at most IDLE_WAKE; half a period while the safe sequence runs. In a group the
+        estimation's publication runs the step itself, with no wake-up here."""
+        if self.state in ("safe", "stopped"):
+            timeout = self.config.loop.period / 2
+        else:
+            due = self.est_at if self.state in ("armed", "running") else math.inf
+            newest = self.buffer.newest
+            if self.state == "running" and newest is not None:
+                due = min(due, *newest)
+            timeout = min(max(due + self.settings.staleness - self.clock.now(), 0.0) + 1e-4,
+                          IDLE_WAKE)
+        self.inputs.wait(self._version, timeout=timeout)
+
     def loop_once(self) -> bool:
-        period = self.config.loop.period
-        fresh = self._take_estimate(period / 2)
+        fresh = self._take_estimate(0.0)
         now = self.clock.now()
         limit = self.settings.staleness
         for ref_msg, arrived in self.refs.drain():

@@ -20,7 +20,7 @@ class EstimationService(Service):
     def setup(self) -> None:
         c = self.config
         self.publisher("predicted")
-        self.states = self.subscribe("state")
+        self.states = self.subscribe("state", triggers=True)
         self.latency = self.subscribe("latency")
         self._version = 0
         self._lat_version = 0
@@ -32,8 +32,11 @@ class EstimationService(Service):
         )
         self.state = "running"
 
+    def wait(self) -> None:
+        self.states.wait(self._version, timeout=0.1)
+
     def loop_once(self) -> bool:
-        version, msg = self.states.wait(self._version, timeout=0.1)
+        version, msg = self.states.take(self._version)
         if msg is None:
             return True
         self._version = version

@@ -10,6 +10,7 @@ SIGINT/SIGTERM set an event and the service makes its output safe, undeclares an
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 import json
 import logging
@@ -158,21 +159,38 @@ class RigClock:
 
 
 class LocalBus:
-    """In-process delivery between the services of one group (:func:`run_group`): a
-    publisher hands its payload to the other members' Inboxes in its own thread, before the
-    Zenoh put, so a stage wakes the next with no network hop and no Zenoh thread between."""
+    """In-process delivery between the services of one group (:func:`run_group`).
+
+    A publisher hands its message map to the other members' Inboxes in its own thread, before
+    it packs it for the Zenoh put. A member that subscribed with ``triggers=True`` (the
+    estimation to ``state``, the actuation to ``predicted``) then runs its step right there,
+    in the publisher's thread: sensing → estimation → actuation → motor command is one call
+    chain, as in a single-tasking real-time controller, with no thread switch, no pack and
+    no Zenoh hop between the stages. A member that does not take the step (stopping, not set
+    up yet) is woken instead.
+    """
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._inboxes: dict[str, tuple[messages.Inbox, ...]] = {}
+        self._inboxes: dict[str, tuple[tuple[messages.Inbox, Callable[[], bool] | None], ...]]
+        self._inboxes = {}
 
-    def register(self, stream: str, inbox: messages.Inbox) -> None:
+    def register(self, stream: str, inbox: messages.Inbox,
+                 react: Callable[[], bool] | None = None) -> None:
+        """Deliver ``stream`` to ``inbox``; then call ``react`` (True: the step was taken)."""
         with self._lock:
-            self._inboxes[stream] = (*self._inboxes.get(stream, ()), inbox)
+            self._inboxes[stream] = (*self._inboxes.get(stream, ()), (inbox, react))
 
-    def deliver(self, stream: str, payload: bytes) -> None:
-        for inbox in self._inboxes.get(stream, ()):
-            inbox.put(payload)
+    def deliver(self, stream: str, msg: dict[str, Any]) -> None:
+        """Hand ``msg`` (validated by :func:`rthm.messages.message`, shared read-only) to
+        every registered Inbox of ``stream``."""
+        for inbox, react in self._inboxes.get(stream, ()):
+            if react is None:
+                inbox.put_message(msg)
+            else:
+                inbox.put_message(msg, notify=False)
+                if not react():
+                    inbox.notify()
 
 
 class Service:
@@ -199,19 +217,30 @@ class Service:
         self.control = messages.Inbox("control")
         self._control_version = 0
         self.started_at = time.monotonic()
+        # one step at a time: the service's own loop, or a step a group member's publication
+        # runs in its thread (subscribe(..., triggers=True))
+        self.step_lock = threading.Lock()
+        self.ready = threading.Event()  # setup() done: steps may run
+        self._finished = False  # loop_once said stop
+        self.crashed = False  # a step run by another member's thread raised
 
     # -- wiring ----------------------------------------------------------------------------
     def key(self, stream: str) -> str:
         return messages.STREAMS[stream].key(self.settings.rig)
 
-    def subscribe(self, stream: str, *, history: int = 0) -> messages.Inbox:
+    def subscribe(self, stream: str, *, history: int = 0,
+                  triggers: bool = False) -> messages.Inbox:
+        """An Inbox fed with ``stream``. ``triggers``: the service's step is driven by this
+        stream; in a group, a member's message on it runs :meth:`loop_once` at once in the
+        publisher's thread (see :class:`LocalBus`), and :meth:`wait` only has to wake for
+        other sources and for timeouts."""
         inbox = messages.Inbox(stream, history=history)
         self.inboxes[stream] = inbox
         origin = None
         if self.local is not None:
             # in a group: the members' messages come straight from the publishing thread,
             # everyone else's through Zenoh
-            self.local.register(stream, inbox)
+            self.local.register(stream, inbox, self._react if triggers else None)
             origin = zenoh.Locality.REMOTE
         self._subs.append(
             self.session.declare_subscriber(
@@ -230,19 +259,25 @@ class Service:
         self.seq[stream] = 0
 
     def publish(self, stream: str, t: float, **values: Any) -> None:
-        payload = messages.encode(stream, seq=self.seq[stream], t=t, **values)
+        msg = messages.message(stream, seq=self.seq[stream], t=t, **values)
         self.seq[stream] += 1
         if self.local is not None:
-            self.local.deliver(stream, payload)  # the group's next stage first
-        self.publishers[stream].put(payload)
+            self.local.deliver(stream, msg)  # the group's next stage first, as the map itself
+        self.publishers[stream].put(messages.pack(msg))
         self.counters["published"] += 1
 
     # -- hooks -----------------------------------------------------------------------------
     def setup(self) -> None:
         """Declare publishers and subscriptions."""
 
+    def wait(self) -> None:
+        """Block until :meth:`loop_once` may have work (a new input, a timeout). Called
+        without the step lock, so that a group member can run a step meanwhile; services
+        that block inside :meth:`loop_once` (on their own deadlines) leave this empty."""
+
     def loop_once(self) -> bool:
-        """One iteration of the service's loop; False stops the service."""
+        """One iteration of the service's loop, under :attr:`step_lock`; False stops the
+        service."""
         raise NotImplementedError
 
     def make_safe(self) -> None:
@@ -295,6 +330,7 @@ class Service:
     def run(self) -> int:
         """Open the session, serve until stopped, shut down safely. Returns the exit code."""
         install_signal_handlers(self.stop, self.last_words)
+        tight_timers()
         if not set_priority(self.name, self.settings.priority):
             return 2
         session = open_session(self.name, self.settings.zenoh)
@@ -328,24 +364,56 @@ class Service:
         """Set up, then loop until stopped or :meth:`loop_once` says so. 0, or 1 on an error."""
         try:
             self.setup()
-            while not self.stop.is_set():
-                self.poll_control()
-                if not self.loop_once():
-                    break
-                self.counters["loops"] += 1
+            self.ready.set()
+            while not self.stop.is_set() and not self._finished:
+                self.wait()
+                with self.step_lock:
+                    if self.stop.is_set() or self._finished:
+                        break
+                    self._step()
         except Exception:
             log.exception("%s failed", self.name)
             return 1
-        return 0
+        return 1 if self.crashed else 0
+
+    def _step(self) -> None:
+        self.poll_control()
+        if self.loop_once():
+            self.counters["loops"] += 1
+        else:
+            self._finished = True
+
+    def _react(self) -> bool:
+        """A triggering message from a group member: one step in the publisher's thread.
+        False if the step was not taken (not set up yet, stopping), so the member's own loop
+        is woken instead. A step that raises fails this service, not the publisher's."""
+        if not self.ready.is_set() or self.stop.is_set() or self._finished:
+            return False
+        try:
+            with self.step_lock:
+                if self.stop.is_set() or self._finished:
+                    return False
+                self._step()
+        except Exception:
+            log.exception("%s failed", self.name)
+            self.crashed = True
+            self.stop.set()  # its own loop ends and reports the failure to the group
+            return False
+        return True
 
     def detach(self, code: int) -> int:
         """Make safe, close, leave the session; ``code`` or 1 if that failed."""
         deadline = time.monotonic() + self.settings.stop_timeout
+        # a step another member's thread began before the stop may still be running
+        locked = self.step_lock.acquire(timeout=self.settings.stop_timeout / 2)
         try:
             self.make_safe()
         except Exception:
             log.exception("%s: make_safe failed", self.name)
             code = code or 1
+        finally:
+            if locked:
+                self.step_lock.release()
         self.close()
         for sub in self._subs:
             sub.undeclare()
@@ -359,6 +427,19 @@ class Service:
 
     def close(self) -> None:
         """Release the service's own resources (files, hardware) after make_safe."""
+
+
+PR_SET_TIMERSLACK = 29  # prctl(2)
+
+
+def tight_timers() -> None:
+    """Timer slack of 1 ns for this thread and the threads it starts (prctl
+    PR_SET_TIMERSLACK): a sleep to a loop deadline then ends when asked, not up to the 50 µs
+    later that Linux allows normal threads by default. Where prctl is missing, nothing."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_TIMERSLACK, 1, 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
 
 
 def set_priority(name: str, priority: int) -> bool:
@@ -421,6 +502,7 @@ def run_group(services: Sequence[Service]) -> int:
 
     install_signal_handlers(signalled, last_words)
     name = "+".join(svc.name for svc in services)
+    tight_timers()
     if not set_priority(name, max(svc.settings.priority for svc in services)):
         return 2
     session = open_session(name, first.settings.zenoh)

@@ -156,6 +156,7 @@ class Estimation:
         self.degree = c.predictor.degree
         self.irregular = 0  # predictions made on the actual, uneven sample times
         self.count = 0
+        self._uneven_until = 0  # the window holds a step off the period grid up to this count
         self.f_state: float | None = None
         self.b_state: float | None = None
 
@@ -164,10 +165,9 @@ class Estimation:
         the window is on the period grid; a fit on the actual sample times when it is not (a
         sample taken late or skipped by a stalled host), which the fixed weights would read
         as evenly spaced and extrapolate wildly."""
-        steps = np.diff(self.times)
-        if self.samples < 2 or np.all(np.abs(steps - self.period) <= 1e-4 * self.period):
+        if self.samples < 2 or self.count > self._uneven_until:
             return float(self.weights(horizon) @ self.history)
-        if not np.all(steps > 0):
+        if not np.all(np.diff(self.times) > 0):
             return float(self.history[-1])  # times out of order: no extrapolation at all
         self.irregular += 1
         return predict_general(self.times, self.history, self.times[-1] + horizon, self.degree)
@@ -202,6 +202,10 @@ class Estimation:
         self.times[:-1] = self.times[1:]
         self.times[-1] = m.t
         self.count += 1
+        if self.count > 1 and not abs(m.t - float(self.times[-2]) - self.period) \
+                <= 1e-4 * self.period:
+            # this step is off the grid until it leaves the window, samples - 1 steps later
+            self._uneven_until = self.count + self.samples - 2
         h = self.horizon
         h_sub = h + (self.latency_state.latency if self.adaptive else self.fixed_latency)
         warm = self.count >= self.samples

@@ -151,8 +151,10 @@ _PLANS = {name: _plan(s) for name, s in STREAMS.items()}
 _isfinite = math.isfinite
 
 
-def encode(stream: str, *, seq: int, t: float, **values: Any) -> bytes:
-    """Validate and pack one message of ``stream``."""
+def message(stream: str, *, seq: int, t: float, **values: Any) -> dict[str, Any]:
+    """The validated message map of ``stream`` (ValueError naming the field otherwise).
+    :func:`pack` gives its payload; in-process receivers take the map itself
+    (:meth:`Inbox.put_message`) and must not change it."""
     plan = _PLANS[stream]
     if len(values) != len(plan):
         known = {p[0] for p in plan}
@@ -166,7 +168,17 @@ def encode(stream: str, *, seq: int, t: float, **values: Any) -> bytes:
         _validate(stream, msg)
     except DecodeError as exc:
         raise ValueError(str(exc)) from None
+    return msg
+
+
+def pack(msg: Mapping[str, Any]) -> bytes:
+    """The msgpack payload of a map from :func:`message`."""
     return msgpack.packb(msg, use_bin_type=True)
+
+
+def encode(stream: str, *, seq: int, t: float, **values: Any) -> bytes:
+    """Validate and pack one message of ``stream``."""
+    return pack(message(stream, seq=seq, t=t, **values))
 
 
 def decode(stream: str, payload: bytes) -> dict[str, Any]:
@@ -247,9 +259,12 @@ class Inbox:
         self._last_seq: int | None = None
         self._log_interval = log_interval
         self._last_log = -math.inf
+        self._waiting = 0  # threads in wait(): put() notifies only when there are some
         self.received_at = -math.inf  # time.monotonic() of the last good message
 
-    def put(self, payload: bytes) -> None:
+    def put(self, payload: bytes, *, notify: bool = True) -> None:
+        """Decode, validate and store ``payload``; wake the waiters unless ``notify`` is
+        False (the group's in-process delivery, which runs the consumer's step itself)."""
         try:
             msg = decode(self.stream, payload)
         except DecodeError as exc:
@@ -261,6 +276,11 @@ class Inbox:
                     log.warning("dropped bad %s payload (%d so far): %s", self.stream, self.bad,
                                 exc)
             return
+        self.put_message(msg, notify=notify)
+
+    def put_message(self, msg: dict[str, Any], *, notify: bool = True) -> None:
+        """Store a message already validated by :func:`message` or :func:`decode` (the
+        group's in-process delivery: no pack, no unpack); it is read-only from here on."""
         with self._new:
             self.received += 1
             seq = msg["seq"]
@@ -276,7 +296,14 @@ class Inbox:
             self.received_at = time.monotonic()
             if self._keep_history:
                 self._history.append((msg, self.received_at))
-            self._new.notify_all()
+            if notify and self._waiting:
+                self._new.notify_all()
+
+    def notify(self) -> None:
+        """Wake the waiters (after a ``put(..., notify=False)`` that nobody handled)."""
+        with self._new:
+            if self._waiting:
+                self._new.notify_all()
 
     def latest(self) -> dict[str, Any] | None:
         with self._lock:
@@ -300,8 +327,12 @@ class Inbox:
     def wait(self, since: int, timeout: float) -> tuple[int, dict[str, Any] | None]:
         """Block until a message newer than version ``since`` arrives or ``timeout`` passes."""
         with self._new:
-            if self._version <= since:
-                self._new.wait(timeout)
+            if self._version <= since and timeout > 0:
+                self._waiting += 1
+                try:
+                    self._new.wait(timeout)
+                finally:
+                    self._waiting -= 1
             if self._version > since:
                 return self._version, self._latest
             return since, None

@@ -8,9 +8,11 @@ import socket
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 from typing import Any, ClassVar
 
+import numpy as np
 import pytest
 
 from rthm import messages
@@ -119,17 +121,232 @@ def test_the_cli_refuses_a_bad_group(tmp_path: Path) -> None:
 
 
 # -- in-process delivery -------------------------------------------------------------------
-def test_the_local_bus_hands_each_payload_to_every_registered_inbox_once() -> None:
+def test_the_local_bus_hands_each_message_to_every_registered_inbox_once() -> None:
     bus = LocalBus()
     a, b, other = messages.Inbox("state"), messages.Inbox("state"), messages.Inbox("latency")
     bus.register("state", a)
     bus.register("state", b)
     bus.register("latency", other)
-    for k in range(5):
-        bus.deliver("state", messages.encode("state", seq=k, t=0.02 * k, **STATE))
-    bus.deliver("state", b"\x00garbage")
+    sent = [messages.message("state", seq=k, t=0.02 * k, **STATE) for k in range(5)]
+    for msg in sent:
+        bus.deliver("state", msg)
     assert (a.received, b.received, other.received) == (5, 5, 0)
-    assert a.bad == b.bad == 1 and a.latest() is not None and a.latest()["seq"] == 4
+    # the map a member gets is what a remote receiver decodes from the payload
+    assert a.latest() == messages.decode("state", messages.pack(sent[-1])) == b.latest()
+    assert a.latest() is not None and a.latest()["seq"] == 4 and a.gaps == 0
+
+
+class _Handle:
+    def undeclare(self) -> None:
+        pass
+
+
+class FakeSession:
+    """What a Service asks of a Zenoh session, with no network: publications are recorded
+    as (time.monotonic(), key, decoded message)."""
+
+    def __init__(self) -> None:
+        self.puts: list[tuple[float, str, dict[str, Any]]] = []
+
+    def declare_subscriber(self, key: str, callback: Any, **_: Any) -> _Handle:
+        return _Handle()
+
+    def declare_queryable(self, key: str, callback: Any) -> _Handle:
+        return _Handle()
+
+    def declare_publisher(self, key: str, **_: Any) -> Any:
+        session = self
+
+        class Publisher(_Handle):
+            def put(self, payload: bytes) -> None:
+                stream = messages.stream_of(key)
+                session.puts.append((time.monotonic(), key, messages.decode(stream, payload)))
+
+        return Publisher()
+
+    def liveliness(self) -> Any:
+        class Liveliness:
+            def declare_token(self, key: str) -> _Handle:
+                return _Handle()
+
+        return Liveliness()
+
+
+def serving(services: list[Service], bus: LocalBus | None) -> list[threading.Thread]:
+    """The services attached to one FakeSession (a group's LocalBus if given), each serving
+    in its own thread, set up."""
+    session = FakeSession()
+    threads = []
+    for svc in services:
+        svc.local = bus
+        svc.attach(session)
+        threads.append(threading.Thread(target=svc.serve, daemon=True))
+        threads[-1].start()
+    for svc in services:
+        assert svc.ready.wait(10.0), f"{svc.name} was not set up"
+    return threads
+
+
+def ended(services: list[Service], threads: list[threading.Thread]) -> None:
+    for svc in services:
+        svc.stop.set()
+    for th in threads:
+        th.join(5.0)
+        assert not th.is_alive()
+
+
+def test_in_a_group_a_state_runs_estimation_and_actuation_in_the_publishers_thread() -> None:
+    """Each state published into the group comes back as its motor command before deliver()
+    returns, computed in the publishing thread, with the very numbers the blocks give."""
+    from rthm.loop import Actuation, Estimation, Measurement, initial_tension
+    from rthm.rig.virtual import rest_position
+    from rthm.services.actuation import ActuationService
+    from rthm.services.estimation import EstimationService
+
+    _, cfg = resolve("hybrid_case1")
+    T, rig = cfg.loop.period, cfg.rig
+    tension = initial_tension(cfg)
+    values = {"x_us": rest_position(rig, tension, attached=True), "force_meas": tension,
+              "theta_M": tension * rig.r / rig.k_s, "period": T}
+    s = ServiceSettings(rig="chain", epoch=time.monotonic())
+    est, act = EstimationService(s, cfg), ActuationService(s, cfg)
+    bus = LocalBus()
+    threads = serving([est, act], bus)
+    commands = messages.Inbox("motor_cmd", history=1000)
+    stepped_in: list[int] = []
+
+    def record() -> bool:
+        stepped_in.append(threading.get_ident())
+        return True
+
+    bus.register("motor_cmd", commands, record)
+    # the blocks themselves, as the model-in-the-loop runner chains them
+    ref_est = Estimation(cfg, x_ref=rest_position(rig, tension, attached=True))
+    ref_act = Actuation(cfg)
+    expected: list[float] = []
+    previous = None
+    n, arm_at = 200, 50
+    try:
+        for k in range(n):
+            t = k * T
+            theta_e = 0.02 * np.sin(2 * np.pi * 0.5 * t) + 1e-4 * k
+            if k == arm_at:
+                act.control.put_message(messages.message("control", seq=0, t=t, command="arm"))
+            bus.deliver("state", messages.message("state", seq=k, t=t, theta_e=theta_e,
+                                                  **values))
+            assert commands.received == k + 1  # answered before deliver() returned
+            e = ref_est.step(Measurement(t=t, theta_e=theta_e, x_us=values["x_us"],
+                                         force_meas=tension, theta_M=values["theta_M"]))
+            if k == arm_at:
+                assert previous is not None
+                ref_act.enable(previous.theta_M)
+            if k >= arm_at:
+                expected.append(ref_act.step(e, tension, tension))
+            else:
+                expected.append(expected[-1] if expected else e.theta_M)
+            previous = e
+    finally:
+        ended([est, act], threads)
+    got = [msg for msg, _ in commands.drain()]
+    assert [m["t"] for m in got] == [k * T for k in range(n)]
+    assert [m["angle"] for m in got] == expected
+    assert [m["state"] for m in got] == ["configured"] * arm_at + ["armed"] * (n - arm_at)
+    # the actuation's own loop wakes now and then (staleness, control) and may take a message
+    # that has just come in; every other step runs in the publisher's thread
+    assert stepped_in.count(threading.get_ident()) >= 0.9 * n
+    assert est.counters["loops"] == n  # each state stepped once: inline, never again
+
+
+class Triggered(Service):
+    """Steps on each ``state`` (and fails from seq 13 on); its setup can take a while after
+    subscribing."""
+
+    name = "estimation"
+    setup_time = 0.0
+
+    def setup(self) -> None:
+        self.states = self.subscribe("state", triggers=True)
+        self.version = 0
+        self.steps: list[tuple[int, int]] = []  # (seq, thread)
+        self.stop.wait(self.setup_time)
+
+    def wait(self) -> None:
+        self.states.wait(self.version, timeout=5.0)
+
+    def loop_once(self) -> bool:
+        self.version, msg = self.states.take(self.version)
+        if msg is not None:
+            if msg["seq"] >= 13:
+                raise RuntimeError("a bug in the step")
+            self.steps.append((msg["seq"], threading.get_ident()))
+        return True
+
+
+def test_a_member_that_cannot_step_yet_is_woken_and_steps_in_its_own_thread() -> None:
+    _, cfg = resolve("hybrid_case1")
+    svc = Triggered(ServiceSettings(rig="wake"), cfg)
+    svc.setup_time = 0.3
+    bus = LocalBus()
+    svc.local = bus
+    svc.attach(FakeSession())
+    thread = threading.Thread(target=svc.serve, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 10.0
+    while "state" not in svc.inboxes and time.monotonic() < deadline:
+        time.sleep(0.001)
+    start = time.monotonic()
+    bus.deliver("state", messages.message("state", seq=0, t=0.0, **STATE))  # mid-setup
+    while not svc.steps and time.monotonic() < start + 4.0:
+        time.sleep(0.001)
+    assert svc.steps == [(0, thread.ident)]  # stepped once, by its own loop, well before 5 s
+    bus.deliver("state", messages.message("state", seq=1, t=0.02, **STATE))
+    assert svc.steps[-1] == (1, threading.get_ident())  # set up now: inline
+    ended([svc], [thread])
+
+
+def test_a_step_that_raises_in_the_publishers_thread_fails_its_own_service() -> None:
+    _, cfg = resolve("hybrid_case1")
+    s = settings()
+    producer, consumer = Producer(s, cfg), Triggered(s, cfg)
+    assert in_thread([producer, consumer])["code"] == 1
+    assert consumer.crashed and consumer.steps and consumer.steps[-1][0] == 12
+    assert 13 < producer.sent < 200  # the producer went on until the group was stopped
+
+
+def test_the_actuation_goes_safe_within_a_period_of_the_limit_when_estimates_stop() -> None:
+    """Its own loop wakes when the newest estimate goes stale, not only on new messages."""
+    from rthm.services.actuation import ActuationService
+
+    _, cfg = resolve("hybrid_case1")
+    T = cfg.loop.period
+    s = ServiceSettings(rig="stale", epoch=time.monotonic(), staleness=0.2)
+    act = ActuationService(s, cfg)
+    threads = serving([act], None)
+    session = act.session
+    try:
+        sent = 0
+        arrived = time.monotonic()
+        for k in range(25):
+            if k == 5:
+                act.control.put(messages.encode("control", seq=0, t=0.0, command="arm"))
+            act.inputs.put(messages.encode(
+                "predicted", seq=k, t=k * T, theta_w=0.0, theta_w_pred=0.0, x_P_hat=0.2,
+                x_pred=0.2, force_hat=5.0, force_meas=5.0, theta_M=0.4, horizon=0.04,
+                horizon_sub=0.06))  # as a Zenoh callback does: notifies the loop
+            arrived = time.monotonic()
+            sent += 1
+            time.sleep(T)
+        deadline = arrived + 2.0
+        while time.monotonic() < deadline and not any(
+                m["state"] == "safe" for _, _, m in session.puts):
+            time.sleep(0.001)
+    finally:
+        ended([act], threads)
+    states = [(at, m["state"]) for at, key, m in session.puts if key.endswith("/motor_cmd")]
+    assert any(state == "armed" for _, state in states)
+    safe_at = next(at for at, state in states if state == "safe")
+    assert 0.2 <= safe_at - arrived <= 0.2 + T + 0.03, safe_at - arrived  # 30 ms: scheduling
+    assert act.reason == "no estimate" and sent == 25
 
 
 class Producer(Service):
