@@ -15,7 +15,9 @@ processes of one host share, so one-way times need no clock sync.
    payload to an :class:`~rthm.messages.Inbox` (decode + validate) and takes the time after it.
    The raw path puts the same payload bytes, pre-encoded, with only the 8 bytes of ``t``
    patched in place (``struct``), with the same options, and reads ``t`` back with ``struct``:
-   Zenoh without the codec. The two paths alternate tick by tick (seeded random order within
+   Zenoh without the codec. Both paths time their own part alike (a clock read before it and
+   after it, inside the measured span: encode / patch on the publisher, Inbox.put / unpack of
+   ``t`` on the subscriber). The two paths alternate tick by tick (seeded random order within
    each pair) at ``hop_rate``, so the machine's noise hits both alike; the first ``hop_warmup``
    of each are dropped. Latency = receive time − ``t``.
 2. **Loop** (``loop``, at 100 Hz and 1 kHz, in the layouts of ``Plan.loops``): a logger, an
@@ -53,7 +55,8 @@ specs, logs, results, MCAP files). ``latency.json``, all times in seconds::
              "publisher_overruns", "inbox": {received, bad, gaps, stale},
              "rthm": P, "raw": P, "ratio": {"p50", "p90", "p99"},
              "codec": {"encode", "inbox_put", "payload_bytes"},
-             "codec_in_run": {"encode": P, "inbox_put": P}, "wall"},
+             "codec_in_run": {"encode": P, "inbox_put": P, "raw_patch": P, "raw_parse": P},
+             "wall"},
      "loop": [{"rate", "period", "samples", "answered", "unanswered", "latency": P,
                "lateness": P, "overruns", "conflated": {"estimation", "actuation"},
                "gaps": {"estimation/state", "actuation/predicted", "sensing/motor_cmd"},
@@ -374,6 +377,7 @@ def _hop_subscriber(spec: dict[str, Any]) -> int:
     rthm_lat: list[float] = []
     raw_lat: list[float] = []
     put_time: list[float] = []  # duration of Inbox.put in the callback [s]
+    parse_time: list[float] = []  # the raw path's find + unpack of t, timed alike [s]
     done = threading.Event()
 
     def on_rthm(sample: Any) -> None:
@@ -391,9 +395,12 @@ def _hop_subscriber(spec: dict[str, Any]) -> int:
 
     def on_raw(sample: Any) -> None:
         data = sample.payload.to_bytes()
+        start = clock.now()
         i = data.find(_T_MARK)
         t = struct.unpack_from(">d", data, i + 3)[0]
-        raw_lat.append(clock.now() - t)
+        now = clock.now()
+        raw_lat.append(now - t)
+        parse_time.append(now - start)
         if len(rthm_lat) >= expected and len(raw_lat) >= expected:
             done.set()
 
@@ -407,7 +414,7 @@ def _hop_subscriber(spec: dict[str, Any]) -> int:
         for sub in subs:
             sub.undeclare()
     _write_json(spec["result"], {"rthm": rthm_lat, "raw": raw_lat, "put_time": put_time,
-                                 "inbox": inbox.counters()})
+                                 "parse_time": parse_time, "inbox": inbox.counters()})
     return 0
 
 
@@ -437,7 +444,10 @@ def _hop_publisher(spec: dict[str, Any]) -> int:
     offsets = [p.find(_T_MARK) + 3 for p in raw]
     rthm_first = np.random.default_rng(spec["seed"]).random(total) < 0.5
     sent = {"rthm": 0, "raw": 0}
-    encode_time: list[float] = []  # from the stamp t to the put [s]
+    # from the stamp t to the put [s]; both paths time their part alike, so that the timing
+    # itself (a clock read and an append in the measured span) does not tilt the ratio
+    encode_time: list[float] = []
+    patch_time: list[float] = []
     error = ""
     with zenoh.open(_zenoh_settings(spec).zenoh_config()) as session:
         options: dict[str, Any] = {"congestion_control": zenoh.CongestionControl.BLOCK,
@@ -460,9 +470,12 @@ def _hop_publisher(spec: dict[str, Any]) -> int:
                         encode_time.append(clock.now() - t)
                         pub_rthm.put(payload)
                     else:
+                        t = clock.now()
                         buf = raw[k]
-                        struct.pack_into(">d", buf, offsets[k], clock.now())
-                        pub_raw.put(bytes(buf))
+                        struct.pack_into(">d", buf, offsets[k], t)
+                        data = bytes(buf)
+                        patch_time.append(clock.now() - t)
+                        pub_raw.put(data)
                     sent[path] += 1
                 if stop.is_set():
                     break
@@ -470,7 +483,8 @@ def _hop_publisher(spec: dict[str, Any]) -> int:
         pub_rthm.undeclare()
         pub_raw.undeclare()
     _write_json(spec["result"], {"sent": sent, "overruns": ticks.overruns,
-                                 "encode_time": encode_time, "error": error})
+                                 "encode_time": encode_time, "patch_time": patch_time,
+                                 "error": error})
     return 0
 
 
@@ -762,7 +776,9 @@ def measure_hop(plan: Plan, work: Path) -> tuple[dict[str, Any], dict[str, np.nd
         "publisher_overruns": pub["overruns"], "inbox": sub["inbox"],
         "rthm": stats["rthm"], "raw": stats["raw"], "ratio": ratio, "codec": codec_costs(),
         "codec_in_run": {"encode": percentiles(pub["encode_time"][plan.hop_warmup:]),
-                         "inbox_put": percentiles(sub["put_time"][plan.hop_warmup:])},
+                         "inbox_put": percentiles(sub["put_time"][plan.hop_warmup:]),
+                         "raw_patch": percentiles(pub["patch_time"][plan.hop_warmup:]),
+                         "raw_parse": percentiles(sub["parse_time"][plan.hop_warmup:])},
     }
     return figures, samples
 
@@ -966,7 +982,9 @@ def markdown(figures: dict[str, Any]) -> list[str]:
              f"{codec['payload_bytes']} B"),
         _row("hop raw Zenoh, same bytes", hop["raw"],
              f"received {hop['received']['raw']}/{hop['sent']['raw']} incl. warm-up; "
-             f"rthm/raw p50 {hop['ratio']['p50']:.2f}, p90 {hop['ratio']['p90']:.2f}, "
+             f"patch + unpack of t p50 {_us(hop['codec_in_run']['raw_patch']['p50'])} + "
+             f"{_us(hop['codec_in_run']['raw_parse']['p50'])} µs; rthm/raw p50 "
+             f"{hop['ratio']['p50']:.2f}, p90 {hop['ratio']['p90']:.2f}, "
              f"p99 {hop['ratio']['p99']:.2f}"),
     ]
     for lp in figures["loop"]:

@@ -171,9 +171,18 @@ def message(stream: str, *, seq: int, t: float, **values: Any) -> dict[str, Any]
     return msg
 
 
+_packers = threading.local()  # a msgpack Packer is not thread-safe: one per thread
+
+
 def pack(msg: Mapping[str, Any]) -> bytes:
-    """The msgpack payload of a map from :func:`message`."""
-    return msgpack.packb(msg, use_bin_type=True)
+    """The msgpack payload of a map from :func:`message` (strings as str, binaries as bin).
+    Each thread reuses its own Packer: msgpack.packb builds one, with its buffer, per call."""
+    try:
+        packer = _packers.packer
+    except AttributeError:
+        packer = _packers.packer = msgpack.Packer(use_bin_type=True)
+    payload: bytes = packer.pack(msg)
+    return payload
 
 
 def encode(stream: str, *, seq: int, t: float, **values: Any) -> bytes:
@@ -281,7 +290,7 @@ class Inbox:
     def put_message(self, msg: dict[str, Any], *, notify: bool = True) -> None:
         """Store a message already validated by :func:`message` or :func:`decode` (the
         group's in-process delivery: no pack, no unpack); it is read-only from here on."""
-        with self._new:
+        with self._lock:  # the Condition's own lock (a Python-level __enter__ less)
             self.received += 1
             seq = msg["seq"]
             if self._last_seq is not None and seq > self._last_seq + 1:
@@ -301,7 +310,7 @@ class Inbox:
 
     def notify(self) -> None:
         """Wake the waiters (after a ``put(..., notify=False)`` that nobody handled)."""
-        with self._new:
+        with self._lock:
             if self._waiting:
                 self._new.notify_all()
 
