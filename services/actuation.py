@@ -104,7 +104,7 @@ class ActuationService(Service):
             due = self.est_at if self.state in ("armed", "running") else math.inf
             newest = self.buffer.newest
             if self.state == "running" and newest is not None:
-                due = min(due, *newest)
+                due = min(due, newest[0], newest[1])  # echoed t, arrival
             timeout = min(max(due + self.settings.staleness - self.clock.now(), 0.0) + 1e-4,
                           IDLE_WAKE)
         self.inputs.wait(self._version, timeout=timeout)

@@ -313,8 +313,11 @@ def test_a_step_that_raises_in_the_publishers_thread_fails_its_own_service() -> 
     assert 13 < producer.sent < 200  # the producer went on until the group was stopped
 
 
-def test_the_actuation_goes_safe_within_a_period_of_the_limit_when_estimates_stop() -> None:
-    """Its own loop wakes when the newest estimate goes stale, not only on new messages."""
+@pytest.mark.parametrize("running", [False, True], ids=["armed", "running"])
+def test_the_actuation_goes_safe_within_a_period_of_the_limit_when_inputs_stop(
+        running: bool) -> None:
+    """Its own loop wakes when the newest estimate (armed) or the newest force reference
+    (running) goes stale, not only on new messages: here nothing arrives after the last."""
     from rthm.services.actuation import ActuationService
 
     _, cfg = resolve("hybrid_case1")
@@ -323,30 +326,37 @@ def test_the_actuation_goes_safe_within_a_period_of_the_limit_when_estimates_sto
     act = ActuationService(s, cfg)
     threads = serving([act], None)
     session = act.session
+
+    def control(command: str) -> None:
+        act.control.put(messages.encode("control", seq=0, t=0.0, command=command))
+
     try:
-        sent = 0
         arrived = time.monotonic()
         for k in range(25):
             if k == 5:
-                act.control.put(messages.encode("control", seq=0, t=0.0, command="arm"))
+                control("arm")
+            if k == 10 and running:
+                control("start")
+            t = act.clock.now()
+            act.refs.put(messages.encode("force_ref", seq=k, t=t, force_ref=5.0, x_N=0.0,
+                                         F_ext=0.0))
             act.inputs.put(messages.encode(
-                "predicted", seq=k, t=k * T, theta_w=0.0, theta_w_pred=0.0, x_P_hat=0.2,
+                "predicted", seq=k, t=t, theta_w=0.0, theta_w_pred=0.0, x_P_hat=0.2,
                 x_pred=0.2, force_hat=5.0, force_meas=5.0, theta_M=0.4, horizon=0.04,
                 horizon_sub=0.06))  # as a Zenoh callback does: notifies the loop
             arrived = time.monotonic()
-            sent += 1
             time.sleep(T)
         deadline = arrived + 2.0
         while time.monotonic() < deadline and not any(
-                m["state"] == "safe" for _, _, m in session.puts):
+                m.get("state") == "safe" for _, _, m in session.puts):
             time.sleep(0.001)
     finally:
         ended([act], threads)
     states = [(at, m["state"]) for at, key, m in session.puts if key.endswith("/motor_cmd")]
-    assert any(state == "armed" for _, state in states)
+    assert any(state == ("running" if running else "armed") for _, state in states)
     safe_at = next(at for at, state in states if state == "safe")
     assert 0.2 <= safe_at - arrived <= 0.2 + T + 0.03, safe_at - arrived  # 30 ms: scheduling
-    assert act.reason == "no estimate" and sent == 25
+    assert act.reason == ("stale force reference" if running else "no estimate")
 
 
 class Producer(Service):
