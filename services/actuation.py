@@ -34,6 +34,7 @@ class ActuationService(Service):
         self.publisher("motor_cmd")
         self.publisher("latency")
         self.inputs = self.subscribe("predicted", triggers=True)
+        self.control_wakes = self.inputs  # an estop wakes the loop even with no estimates
         self.refs = self.subscribe("force_ref", history=256)
         self.buffer = ReferenceBuffer(c.loop.period, window=c.predictor.latency_window)
         self._version = 0
@@ -48,6 +49,7 @@ class ActuationService(Service):
         self.enabled = False
         self.final = False  # set by the shutdown: the drive stays disabled
         self.safe_since: float | None = None
+        self.safe_step_at = -math.inf  # rig time of the last step of the safe sequence
         self.reason = ""
         for k in ("safe_entries", "stale_refs", "stale_inputs"):
             self.counters[k] = 0
@@ -106,7 +108,7 @@ class ActuationService(Service):
             if self.state == "running" and newest is not None:
                 due = min(due, newest[0], newest[1])  # echoed t, arrival
             timeout = min(max(due + self.settings.staleness - self.clock.now(), 0.0) + 1e-4,
-                          IDLE_WAKE)
+                          IDLE_WAKE, self.settings.staleness)
         self.inputs.wait(self._version, timeout=timeout)
 
     def loop_once(self) -> bool:
@@ -149,6 +151,9 @@ class ActuationService(Service):
             self.command = self.actuation.step(est, force_ref, force_ff)
         elif self.state in ("safe", "stopped") and self.enabled:
             assert self.safe_since is not None
+            if not fresh and now - self.safe_step_at < self.config.loop.period:
+                return  # one step of the rate-limited sequence per period, however woken
+            self.safe_step_at = now
             measured = est if now - self.est_at <= self.settings.staleness else None
             base = self.command if math.isfinite(self.command) else est.theta_M
             self.command = self.actuation.safe_command(measured, base)
@@ -200,6 +205,12 @@ class ActuationService(Service):
         """A second signal: no hold; the drive is told to disable before the process goes."""
         if not getattr(self, "enabled", False) or self.est is None:
             return
+        self.stop.set()  # no new step, from this loop or a group member's thread
+        # let a step under way finish, so that its command cannot follow the disable; never
+        # wait long (the interrupted thread may be the one holding the lock)
+        locked = self.step_lock.acquire(timeout=LAST_WORDS_GRACE / 4)
+        if locked:
+            self.step_lock.release()
         self.final = True
         self.enabled = False
         if not (math.isfinite(self.command) and abs(self.command) < 1e6):

@@ -161,10 +161,10 @@ class RigClock:
 class LocalBus:
     """In-process delivery between the services of one group (:func:`run_group`).
 
-    A publisher hands its message map to the other members' Inboxes in its own thread, before
-    it packs it for the Zenoh put. A member that subscribed with ``triggers=True`` (the
-    estimation to ``state``, the actuation to ``predicted``) then runs its step right there,
-    in the publisher's thread: sensing → estimation → actuation → motor command is one call
+    A publisher hands its message map to the other members' Inboxes in its own thread, packs
+    it for the Zenoh put, and then a member that subscribed with ``triggers=True`` (the
+    estimation to ``state``, the actuation to ``predicted``) runs its step right there, in
+    the publisher's thread: sensing → estimation → actuation → motor command is one call
     chain, as in a single-tasking real-time controller, with no thread switch, no pack and
     no Zenoh hop between the stages. A member that does not take the step (stopping, not set
     up yet) is woken instead.
@@ -181,16 +181,20 @@ class LocalBus:
         with self._lock:
             self._inboxes[stream] = (*self._inboxes.get(stream, ()), (inbox, react))
 
-    def deliver(self, stream: str, msg: dict[str, Any]) -> None:
+    def deliver(self, stream: str, msg: dict[str, Any],
+                send: Callable[[], None] | None = None) -> None:
         """Hand ``msg`` (validated by :func:`rthm.messages.message`, shared read-only) to
-        every registered Inbox of ``stream``."""
-        for inbox, react in self._inboxes.get(stream, ()):
-            if react is None:
-                inbox.put_message(msg)
-            else:
-                inbox.put_message(msg, notify=False)
-                if not react():
-                    inbox.notify()
+        every registered Inbox of ``stream``, call ``send`` (the Zenoh put: a remote
+        subscriber, such as the substructure, then need not wait for the chain below), then
+        run the members' steps."""
+        targets = self._inboxes.get(stream, ())
+        for inbox, react in targets:
+            inbox.put_message(msg, notify=react is None)
+        if send is not None:
+            send()
+        for inbox, react in targets:
+            if react is not None and not react():
+                inbox.notify()
 
 
 class Service:
@@ -223,6 +227,7 @@ class Service:
         self.ready = threading.Event()  # setup() done: steps may run
         self._finished = False  # loop_once said stop
         self.crashed = False  # a step run by another member's thread raised
+        self.control_wakes: messages.Inbox | None = None  # whose waiters a command wakes
 
     # -- wiring ----------------------------------------------------------------------------
     def key(self, stream: str) -> str:
@@ -261,9 +266,11 @@ class Service:
     def publish(self, stream: str, t: float, **values: Any) -> None:
         msg = messages.message(stream, seq=self.seq[stream], t=t, **values)
         self.seq[stream] += 1
-        if self.local is not None:
-            self.local.deliver(stream, msg)  # the group's next stage first, as the map itself
-        self.publishers[stream].put(messages.pack(msg))
+        publisher = self.publishers[stream]
+        if self.local is None:
+            publisher.put(messages.pack(msg))
+        else:  # the group's members get the map itself; their steps run after the put
+            self.local.deliver(stream, msg, lambda: publisher.put(messages.pack(msg)))
         self.counters["published"] += 1
 
     # -- hooks -----------------------------------------------------------------------------
@@ -321,6 +328,11 @@ class Service:
                 log.warning("reply on %s failed: %s", key, exc)
         return on_query
 
+    def _on_control_sample(self, sample: Any) -> None:
+        self.control.put(sample.payload.to_bytes())
+        if self.control_wakes is not None:
+            self.control_wakes.notify()  # a loop asleep in wait() sees the command at once
+
     def poll_control(self) -> None:
         version, msg = self.control.take(self._control_version)
         if msg is not None:
@@ -342,12 +354,10 @@ class Service:
             return self.detach(code)
 
     def attach(self, session: Any) -> None:
-        """Join ``session``: liveliness token, status queryable, control subscription."""
+        """Join ``session``: status and configuration queryables, control subscription, then
+        the liveliness token."""
         self._subs: list[Any] = []
         self.session = session
-        self._token = session.liveliness().declare_token(
-            f"rthm/{self.settings.rig}/{messages.HEALTH_PREFIX}/{self.name}"
-        )
         self._status_key = f"rthm/{self.settings.rig}/{messages.STATUS_PREFIX}/{self.name}"
         self._queryable = session.declare_queryable(
             self._status_key, self._replier(self._status_key, self._status_payload))
@@ -355,9 +365,11 @@ class Service:
         self._config_queryable = session.declare_queryable(
             config_key, self._replier(config_key, self._config_payload))
         self._subs.append(
-            session.declare_subscriber(
-                self.key("control"), lambda s: self.control.put(s.payload.to_bytes())
-            )
+            session.declare_subscriber(self.key("control"), self._on_control_sample)
+        )
+        # the token last: whoever sees it alive can query the status and the configuration
+        self._token = session.liveliness().declare_token(
+            f"rthm/{self.settings.rig}/{messages.HEALTH_PREFIX}/{self.name}"
         )
 
     def serve(self) -> int:
@@ -373,6 +385,7 @@ class Service:
                     self._step()
         except Exception:
             log.exception("%s failed", self.name)
+            self._finished = True  # no more steps from other members' threads either
             return 1
         return 1 if self.crashed else 0
 

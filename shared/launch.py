@@ -139,6 +139,7 @@ def load_deployment(path: Path) -> Deployment:
 
 LAUNCHER_KEYS = ("rig", "epoch", "out")
 """Service settings the launcher sets itself (from the deployment and its clock)."""
+CONFIG_WAIT = 5.0  # s a service may take to answer its configuration query, token seen
 
 
 def service_settings(dep: Deployment, overrides: dict[str, dict[str, Any]]
@@ -455,10 +456,17 @@ class Launcher:
         ours = msgpack.unpackb(msgpack.packb(self.config.to_dict(), use_bin_type=True,
                                              default=str), raw=False)
         for name in self.dep.all_services():
-            try:
-                theirs = config_of(self.session, self.dep.rig, name, timeout=2.0)["config"]
-            except (TimeoutError, KeyError):
-                return f"service {name} did not report its configuration"
+            deadline = time.monotonic() + CONFIG_WAIT
+            while True:
+                try:
+                    theirs = config_of(self.session, self.dep.rig, name, timeout=2.0)["config"]
+                    break
+                except (TimeoutError, KeyError):
+                    # a query that meets no queryable ends at once: the service's may not have
+                    # reached this host yet, though its token has
+                    if time.monotonic() > deadline:
+                        return f"service {name} did not report its configuration"
+                    time.sleep(0.1)
             diff = _first_difference(ours, theirs)
             if diff is not None:
                 key, mine, other = diff

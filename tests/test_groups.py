@@ -3,6 +3,7 @@ with ``"sensing+estimation+actuation"``) and service settings in deployment file
 
 from __future__ import annotations
 
+import itertools
 import json
 import socket
 import subprocess
@@ -212,6 +213,7 @@ def test_in_a_group_a_state_runs_estimation_and_actuation_in_the_publishers_thre
     est, act = EstimationService(s, cfg), ActuationService(s, cfg)
     bus = LocalBus()
     threads = serving([est, act], bus)
+    session = est.session
     commands = messages.Inbox("motor_cmd", history=1000)
     stepped_in: list[int] = []
 
@@ -254,7 +256,8 @@ def test_in_a_group_a_state_runs_estimation_and_actuation_in_the_publishers_thre
     # the actuation's own loop wakes now and then (staleness, control) and may take a message
     # that has just come in; every other step runs in the publisher's thread
     assert stepped_in.count(threading.get_ident()) >= 0.9 * n
-    assert est.counters["loops"] == n  # each state stepped once: inline, never again
+    predicted = [m["t"] for _, key, m in session.puts if key.endswith("/predicted")]
+    assert predicted == [k * T for k in range(n)]  # each state stepped once, never again
 
 
 class Triggered(Service):
@@ -264,10 +267,15 @@ class Triggered(Service):
     name = "estimation"
     setup_time = 0.0
 
+    def __init__(self, settings: ServiceSettings, config: Any) -> None:
+        super().__init__(settings, config)
+        self.subscribed = threading.Event()
+
     def setup(self) -> None:
         self.states = self.subscribe("state", triggers=True)
         self.version = 0
         self.steps: list[tuple[int, int]] = []  # (seq, thread)
+        self.subscribed.set()
         self.stop.wait(self.setup_time)
 
     def wait(self) -> None:
@@ -291,9 +299,7 @@ def test_a_member_that_cannot_step_yet_is_woken_and_steps_in_its_own_thread() ->
     svc.attach(FakeSession())
     thread = threading.Thread(target=svc.serve, daemon=True)
     thread.start()
-    deadline = time.monotonic() + 10.0
-    while "state" not in svc.inboxes and time.monotonic() < deadline:
-        time.sleep(0.001)
+    assert svc.subscribed.wait(10.0)
     start = time.monotonic()
     bus.deliver("state", messages.message("state", seq=0, t=0.0, **STATE))  # mid-setup
     while not svc.steps and time.monotonic() < start + 4.0:
@@ -315,10 +321,14 @@ def test_a_step_that_raises_in_the_publishers_thread_fails_its_own_service() -> 
 
 @pytest.mark.parametrize("running", [False, True], ids=["armed", "running"])
 def test_the_actuation_goes_safe_within_a_period_of_the_limit_when_inputs_stop(
-        running: bool) -> None:
+        running: bool, monkeypatch: pytest.MonkeyPatch) -> None:
     """Its own loop wakes when the newest estimate (armed) or the newest force reference
-    (running) goes stale, not only on new messages: here nothing arrives after the last."""
+    (running) goes stale, not only on new messages: here nothing arrives after the last.
+    (With the idle wake-up at 1 s, only the due time can wake it in time.)"""
+    from rthm.services import actuation
     from rthm.services.actuation import ActuationService
+
+    monkeypatch.setattr(actuation, "IDLE_WAKE", 1.0)
 
     _, cfg = resolve("hybrid_case1")
     T = cfg.loop.period
@@ -337,7 +347,8 @@ def test_the_actuation_goes_safe_within_a_period_of_the_limit_when_inputs_stop(
                 control("arm")
             if k == 10 and running:
                 control("start")
-            t = act.clock.now()
+            stamp = time.monotonic()
+            t = stamp - act.clock.epoch
             act.refs.put(messages.encode("force_ref", seq=k, t=t, force_ref=5.0, x_N=0.0,
                                          F_ext=0.0))
             act.inputs.put(messages.encode(
@@ -355,8 +366,84 @@ def test_the_actuation_goes_safe_within_a_period_of_the_limit_when_inputs_stop(
     states = [(at, m["state"]) for at, key, m in session.puts if key.endswith("/motor_cmd")]
     assert any(state == ("running" if running else "armed") for _, state in states)
     safe_at = next(at for at, state in states if state == "safe")
-    assert 0.2 <= safe_at - arrived <= 0.2 + T + 0.03, safe_at - arrived  # 30 ms: scheduling
+    # stale 0.2 s after the echoed t (running) or the arrival (armed); 30 ms for scheduling
+    assert 0.2 <= safe_at - (stamp if running else arrived) and \
+        safe_at - arrived <= 0.2 + T + 0.03, safe_at - arrived
     assert act.reason == ("stale force reference" if running else "no estimate")
+
+
+def test_an_estop_wakes_the_actuation_at_once_with_no_estimate_coming(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    from rthm.services import actuation
+    from rthm.services.actuation import ActuationService
+
+    monkeypatch.setattr(actuation, "IDLE_WAKE", 1.0)
+    _, cfg = resolve("hybrid_case1")
+    s = ServiceSettings(rig="estop", epoch=time.monotonic(), staleness=5.0)
+    act = ActuationService(s, cfg)
+    threads = serving([act], None)
+
+    class Sample:
+        def __init__(self, payload: bytes) -> None:
+            self.payload = self
+            self.data = payload
+
+        def to_bytes(self) -> bytes:
+            return self.data
+
+    try:
+        act.inputs.put(messages.encode(
+            "predicted", seq=0, t=act.clock.now(), theta_w=0.0, theta_w_pred=0.0,
+            x_P_hat=0.2, x_pred=0.2, force_hat=5.0, force_meas=5.0, theta_M=0.4,
+            horizon=0.04, horizon_sub=0.06))
+        time.sleep(0.05)
+        for seq, command in enumerate(("arm", "estop")):
+            sent = time.monotonic()
+            act._on_control_sample(Sample(messages.encode("control", seq=seq, t=0.0,
+                                                          command=command)))
+            while time.monotonic() < sent + 2.0 and act.state != ("armed", "safe")[seq]:
+                time.sleep(0.0005)
+            assert time.monotonic() - sent < 0.05, command  # not the 1 s idle wake-up
+    finally:
+        ended([act], threads)
+    assert act.reason == "estop"
+
+
+def test_the_safe_sequence_ramps_at_the_rate_limit_however_often_the_loop_wakes() -> None:
+    """Estimates every period and the loop's own wake-ups between them: the motor still
+    moves towards the minimum tension at controller.rate_max, one step per period."""
+    from rthm.services.actuation import ActuationService
+
+    _, cfg = resolve("hybrid_case1")
+    T, rate = cfg.loop.period, cfg.controller.rate_max
+    s = ServiceSettings(rig="ramp", epoch=time.monotonic(), safe_hold=5.0)
+    act = ActuationService(s, cfg)
+    threads = serving([act], None)
+    session = act.session
+
+    def estimate(k: int, theta_w: float) -> None:
+        act.inputs.put(messages.encode(
+            "predicted", seq=k, t=act.clock.now(), theta_w=theta_w, theta_w_pred=theta_w,
+            x_P_hat=0.2, x_pred=0.2, force_hat=5.0, force_meas=5.0, theta_M=0.4,
+            horizon=0.04, horizon_sub=0.06))
+
+    try:
+        for k in range(60):
+            if k == 5:
+                act.control.put(messages.encode("control", seq=0, t=0.0, command="arm"))
+            if k == 20:
+                act.control.put(messages.encode("control", seq=1, t=0.0, command="estop"))
+            estimate(k, 0.0 if k < 20 else 3.0)  # the minimum tension now 3 rad away
+            time.sleep(T)
+    finally:
+        ended([act], threads)
+    ramp = [(at, m["angle"]) for at, key, m in session.puts
+            if key.endswith("/motor_cmd") and m["state"] == "safe" and m["enabled"]]
+    moving = [(at, a) for (at, a), (_, b) in itertools.pairwise(ramp) if b != a]
+    assert len(moving) >= 10
+    (t0, a0), (t1, a1) = moving[0], moving[-1]
+    speed = (a1 - a0) / (t1 - t0)
+    assert 0.7 * rate <= speed <= 1.15 * rate, (speed, rate)
 
 
 class Producer(Service):
