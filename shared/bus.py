@@ -161,13 +161,13 @@ class RigClock:
 class LocalBus:
     """In-process delivery between the services of one group (:func:`run_group`).
 
-    A publisher hands its message map to the other members' Inboxes in its own thread, packs
-    it for the Zenoh put, and then a member that subscribed with ``triggers=True`` (the
-    estimation to ``state``, the actuation to ``predicted``) runs its step right there, in
-    the publisher's thread: sensing → estimation → actuation → motor command is one call
-    chain, as in a single-tasking real-time controller, with no thread switch, no pack and
-    no Zenoh hop between the stages. A member that does not take the step (stopping, not set
-    up yet) is woken instead.
+    A publisher hands its message map to the other members' Inboxes in its own thread, and a
+    member that subscribed with ``triggers=True`` (the estimation to ``state``, the
+    actuation to ``predicted``) runs its step right there, in the publisher's thread, before
+    the publisher packs the message for its Zenoh put. Sensing → estimation → actuation →
+    motor command is one call chain, as in a single-tasking real-time controller, with no
+    thread switch, no pack and no Zenoh hop between the stages. A member that does not take
+    the step (stopping, not set up yet) is woken instead.
     """
 
     def __init__(self) -> None:
@@ -184,17 +184,24 @@ class LocalBus:
     def deliver(self, stream: str, msg: dict[str, Any],
                 send: Callable[[], None] | None = None) -> None:
         """Hand ``msg`` (validated by :func:`rthm.messages.message`, shared read-only) to
-        every registered Inbox of ``stream``, call ``send`` (the Zenoh put: a remote
-        subscriber, such as the substructure, then need not wait for the chain below), then
-        run the members' steps."""
+        every registered Inbox of ``stream``, run the members' steps, then call ``send``
+        (the Zenoh put).
+
+        The motor command is the chain's critical output, so the steps come first: a Zenoh
+        put costs about 30 µs on a 2-core host, and putting ``state`` and ``predicted``
+        before the steps raised the 1 kHz sample → motor command median from 0.21 to 0.28-
+        0.34 ms. A remote subscriber of an intermediate stream (the substructure's
+        ``predicted``) gets it after the steps below it instead, about 0.1 ms later, and
+        that time is inside the loop latency the actuation measures and the horizon
+        compensates."""
         targets = self._inboxes.get(stream, ())
         for inbox, react in targets:
             inbox.put_message(msg, notify=react is None)
-        if send is not None:
-            send()
         for inbox, react in targets:
             if react is not None and not react():
                 inbox.notify()
+        if send is not None:
+            send()
 
 
 class Service:
@@ -269,7 +276,7 @@ class Service:
         publisher = self.publishers[stream]
         if self.local is None:
             publisher.put(messages.pack(msg))
-        else:  # the group's members get the map itself; their steps run after the put
+        else:  # the group's members get the map itself; the put follows their steps
             self.local.deliver(stream, msg, lambda: publisher.put(messages.pack(msg)))
         self.counters["published"] += 1
 
