@@ -457,7 +457,9 @@ def tight_timers() -> None:
     PR_SET_TIMERSLACK): a sleep to a loop deadline then ends when asked, not up to the 50 µs
     later that Linux allows normal threads by default. Where prctl is missing, nothing."""
     try:
-        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_TIMERSLACK, 1, 0, 0, 0)
+        ulong = ctypes.c_ulong  # prctl(2) is variadic over unsigned longs
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_TIMERSLACK, ulong(1), ulong(0),
+                                                ulong(0), ulong(0))
     except (OSError, AttributeError):
         pass
 

@@ -586,3 +586,14 @@ def test_case_one_runs_with_the_rig_side_loop_in_one_process(tmp_path: Path) -> 
     streams = read_log(sorted((out / "log").glob("*.mcap")))
     enabled = streams[f"rthm/rigside{port}/motor_cmd"].fields["enabled"]
     assert enabled[-1] == 0 and max(enabled) == 1  # it ran, and its last word was a disable
+
+
+def test_tight_timers_sets_a_one_nanosecond_timer_slack() -> None:
+    """In a process of its own (/proc shows the main thread's slack; pytest's is left)."""
+    if not Path("/proc/self/timerslack_ns").exists():
+        pytest.skip("no /proc/self/timerslack_ns on this kernel")
+    read = "print(open('/proc/self/timerslack_ns').read().strip())"
+    slack = [int(subprocess.run([sys.executable, "-c", f"{pre}{read}"], capture_output=True,
+                                text=True, timeout=60, check=True).stdout)
+             for pre in ("", "from rthm.bus import tight_timers; tight_timers(); ")]
+    assert slack[0] != 1 and slack[1] == 1
