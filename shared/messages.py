@@ -272,8 +272,8 @@ class Inbox:
         self.received_at = -math.inf  # time.monotonic() of the last good message
 
     def put(self, payload: bytes, *, notify: bool = True) -> None:
-        """Decode, validate and store ``payload``; wake the waiters unless ``notify`` is
-        False (the group's in-process delivery, which runs the consumer's step itself)."""
+        """Decode, validate and store ``payload`` (a Zenoh callback's); wake the waiters
+        unless ``notify`` is False."""
         try:
             msg = decode(self.stream, payload)
         except DecodeError as exc:
@@ -289,7 +289,9 @@ class Inbox:
 
     def put_message(self, msg: dict[str, Any], *, notify: bool = True) -> None:
         """Store a message already validated by :func:`message` or :func:`decode` (the
-        group's in-process delivery: no pack, no unpack); it is read-only from here on."""
+        group's in-process delivery: no pack, no unpack); it is read-only from here on. With
+        ``notify`` False the waiters are not woken: the caller runs the consumer's step
+        itself, or calls :meth:`notify` if it could not."""
         with self._lock:  # the Condition's own lock (a Python-level __enter__ less)
             self.received += 1
             seq = msg["seq"]
@@ -309,7 +311,7 @@ class Inbox:
                 self._new.notify_all()
 
     def notify(self) -> None:
-        """Wake the waiters (after a ``put(..., notify=False)`` that nobody handled)."""
+        """Wake the waiters (after a ``notify=False`` store whose step was not taken)."""
         with self._lock:
             if self._waiting:
                 self._new.notify_all()
