@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from rthm.bus import Service, main_for
 from rthm.loop import Estimation, Measurement, initial_tension
-from rthm.rig.virtual import rest_position
+from rthm.rig.interface import rest_position
 
 
 class EstimationService(Service):

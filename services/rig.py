@@ -1,82 +1,154 @@
-"""Virtual-rig process: the virtual rig's physics in real time, speaking only what hardware
-would — raw sensor frames out (``sense``), motor targets in (``motor_cmd``).
+"""Rig service: the rig backend in real time, speaking only what hardware speaks — raw sensor
+frames out (``sense``), motor targets in (``motor_cmd``).
 
-It also publishes ``truth`` (the true mass position and wire tension) for KPIs; hardware has no
-such stream.
+The backend is the deployment's ``[hardware]`` table's (:mod:`rthm.rig.hardware`): the
+virtual rig's physics (no table), or the FAULHABER motion controller and the sensor front-end
+on serial ports (real hardware, or ``rthm emulate rig``'s ptys). The service ticks every
+``service.stream_period``: it applies the newest motor command (enable → ``activate``, disable
+→ ``deactivate``, a target → ``write``), reads the sensors (``read``) and publishes the frame.
+
+With the virtual rig it also publishes ``truth`` (true mass position and wire tension, for
+KPIs; hardware has no such stream); with hardware, ``drive`` (each acknowledged target's
+sample → controller delay and line time, and the position read back).
+
+A backend that fails (a port that disappears, an error or no answer from the controller, a
+front-end that goes silent) puts the service in its error state: the drive is told to disable,
+the cause is the last line of the service's log, which the launcher prints, and the process
+exits with code 1.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 
 from rthm.bus import Deadlines, Service, main_for
+from rthm.config import ConfigError
 from rthm.loop import initial_tension
-from rthm.rig.virtual import VirtualRig
+from rthm.rig.hardware import VIRTUAL, BackendError, RigBackend, hardware_from_dict, open_backend
+
+log = logging.getLogger("rthm.rig")
 
 
 class RigService(Service):
     name = "rig"
-    WATCHDOG = 1.0  # s without a motor command before the (virtual) drive disables itself
+    WATCHDOG = 1.0  # s without a motor command before the drive is disabled here
 
     def setup(self) -> None:
         c = self.config
         self.publisher("sense")
-        self.publisher("truth")
         self.commands = self.subscribe("motor_cmd")
         self._cmd_version = 0
-        self.rig = VirtualRig(
-            c.rig, seed=c.run.seed, duration=c.run.duration + 600.0,
-            tension=initial_tension(c), attached=c.run.mode != "free_decay",
-        )
+        self.hardware = hardware_from_dict(self.settings.hardware) if self.settings.hardware \
+            else VIRTUAL
+        self.backend: RigBackend = open_backend(
+            self.hardware, c, seed=c.run.seed, tension=initial_tension(c),
+            attached=c.run.mode != "free_decay",
+            clock=lambda monotonic: monotonic - self.clock.epoch)
+        if self.hardware.backend == "virtual":
+            self.publisher("truth")
+        else:
+            self.publisher("drive")
+        try:
+            self.backend.configure()
+        except BackendError as exc:
+            raise ConfigError(f"rig backend {self.hardware.backend}: {exc}") from None
         dt = c.rig.dt
         period = max(dt, round(self.settings.stream_period / dt) * dt)
         self.ticks = Deadlines(self.clock, period, start=math.floor(self.clock.now() / period)
                                * period)
-        self.t_origin = self.ticks.next  # rig time at physics time 0
         self.cmd_delay = 0.0
+        self._acknowledged = -math.inf
+        self._sample_of: dict[float, float] = {}  # arrival → sample time of recent commands
+        self.enabled = False
+        self.fault = ""
         self.state = "running"
 
     def loop_once(self) -> bool:
         t = self.ticks.wait(self.stop)
         if self.stop.is_set():
             return False
-        rig = self.rig
-        tau = t - self.t_origin  # physics time of this tick
+        try:
+            self._apply_command()
+            frame = self.backend.read(t)
+        except BackendError as exc:
+            return self._failed(str(exc))
+        self.publish("sense", t, counter=frame.counter, encoder_count=frame.encoder_count,
+                     us_echo=frame.us_echo, bridge_voltage=frame.bridge_voltage,
+                     motor_position=frame.motor_position)
+        truth = self.backend.truth()
+        if truth is not None:
+            self.publish("truth", t, cmd_delay=self.cmd_delay, **truth)
+        drive = self.backend.drive()
+        if drive is not None and drive["acknowledged"] > self._acknowledged:
+            self._acknowledged = drive["acknowledged"]
+            # the drive knows when the target reached the rig; the stream is stamped with the
+            # sample time the actuation computed it from
+            sample = self._sample_of.get(drive["t_cmd"], drive["t_cmd"])
+            self.publish("drive", sample, cmd_delay=_finite(drive["acknowledged"] - sample),
+                         batch_time=_finite(drive["batch_time"]), position=drive["position"],
+                         position_age=_finite(t - drive["position_t"]))
+        self.counters["overruns"] = self.ticks.overruns
+        return True
+
+    def _apply_command(self) -> None:
+        backend = self.backend
         version, cmd = self.commands.take(self._cmd_version)
         if cmd is not None:
             self._cmd_version = version
             arrived = self.commands.received_at - self.clock.epoch  # rig time
             self.cmd_delay = arrived - cmd["t"]
-            if cmd["enabled"] and not rig.enabled:
-                rig.enable()
-            elif not cmd["enabled"] and rig.enabled:
-                rig.disable()
+            if cmd["enabled"] and not self.enabled:
+                backend.activate()
+                self.enabled = True
+            elif not cmd["enabled"] and self.enabled:
+                backend.deactivate()
+                self.enabled = False
             if cmd["enabled"]:
-                # the target counts from its arrival (physics time), never from before it:
-                # the motor's dead time then starts when the controller got the command
-                rig.command(cmd["angle"], max(rig.state.t, arrived - self.t_origin))
-        if rig.enabled and time.monotonic() - self.commands.received_at > self.WATCHDOG:
-            rig.disable()  # the actuation went silent: the drive does not hold on forever
+                backend.write(cmd["angle"], arrived)
+                self._sample_of[arrived] = cmd["t"]
+                if len(self._sample_of) > 64:
+                    del self._sample_of[next(iter(self._sample_of))]
+        if self.enabled and time.monotonic() - self.commands.received_at > self.WATCHDOG:
+            backend.deactivate()  # the actuation went silent: the drive does not hold on
+            self.enabled = False
             self.counters["watchdog"] = self.counters.get("watchdog", 0) + 1
-        rig.advance(tau)
-        frame = rig.read(rig.state.t)
-        self.publish("sense", t, counter=frame.counter, encoder_count=frame.encoder_count,
-                     us_echo=frame.us_echo, bridge_voltage=frame.bridge_voltage,
-                     motor_position=frame.motor_position)
-        s = rig.state
-        self.publish("truth", t, x_P=s.x, tension=s.tension, theta_M=s.theta_M,
-                     cmd_delay=self.cmd_delay)
-        self.counters["overruns"] = self.ticks.overruns
-        return True
+
+    def _failed(self, cause: str) -> bool:
+        """The backend's error state: the drive was told to disable; say why, and stop."""
+        self.fault = cause
+        self.enabled = False
+        self.crashed = True  # the process exits non-zero and the launcher names the cause
+        self.state = "safe"
+        log.error("rig: hardware fault: %s (drive disabled)", cause)
+        return False
 
     def make_safe(self) -> None:
-        if hasattr(self, "rig"):
-            self.rig.disable()
+        backend = getattr(self, "backend", None)
+        if backend is not None and backend.lifecycle != "error":
+            try:
+                backend.deactivate()
+            except BackendError as exc:
+                log.error("rig: could not disable the drive: %s", exc)
+        self.enabled = False
+
+    def close(self) -> None:
+        backend = getattr(self, "backend", None)
+        if backend is not None:
+            backend.close()
 
     def status(self) -> dict[str, object]:
-        rig = getattr(self, "rig", None)
-        return {"enabled": bool(rig and rig.enabled), "physics_time": rig.state.t if rig else 0.0}
+        backend = getattr(self, "backend", None)
+        return {"enabled": getattr(self, "enabled", False),
+                "backend": backend.name if backend else "",
+                "lifecycle": backend.lifecycle if backend else "unconfigured",
+                "fault": getattr(self, "fault", ""),
+                "backend_counters": dict(getattr(backend, "counters", {}))}
+
+
+def _finite(value: float) -> float:
+    return value if math.isfinite(value) and abs(value) < 10.0 else 0.0
 
 
 def main(argv: list[str] | None = None) -> int:

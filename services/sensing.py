@@ -10,8 +10,7 @@ from typing import Any
 
 from rthm.bus import Deadlines, Service, main_for
 from rthm.loop import Sensing
-from rthm.rig.interface import SensorFrame
-from rthm.rig.virtual import calibration_of
+from rthm.rig.interface import SensorFrame, calibration_of
 
 
 class SensingService(Service):

@@ -561,7 +561,7 @@ def _loop_logger(spec: dict[str, Any]) -> Service:
 def _loop_sensing(spec: dict[str, Any]) -> Service:
     from rthm.bus import Deadlines, Service
     from rthm.loop import initial_tension
-    from rthm.rig.virtual import rest_position
+    from rthm.rig.interface import rest_position
 
     class Sensing(Service):
         """Stand-in for the rig and sensing services (see the module docstring)."""

@@ -86,6 +86,9 @@ class ServiceSettings:
     # after it, Zenoh's among them, inherit it. Needs root or CAP_SYS_NICE (LimitRTPRIO).
     priority: int = 0
     zenoh: ZenohSettings = field(default_factory=ZenohSettings)
+    # the deployment's [hardware] table as given (the rig service validates and opens it:
+    # rthm.rig.hardware); empty: the virtual rig
+    hardware: dict[str, Any] = field(default_factory=dict)
 
 
 def _check(cond: bool, message: str) -> None:
@@ -96,7 +99,9 @@ def _check(cond: bool, message: str) -> None:
 def settings_from_dict(data: dict[str, Any]) -> ServiceSettings:
     service = dict(data.get("service", {}))
     z = dict(data.get("zenoh", {}))
-    known = {f for f in ServiceSettings.__dataclass_fields__ if f != "zenoh"}
+    hardware = data.get("hardware", {})
+    _check(isinstance(hardware, dict), f"[hardware] must be a table (got {hardware!r})")
+    known = {f for f in ServiceSettings.__dataclass_fields__ if f not in ("zenoh", "hardware")}
     for key, value in service.items():
         _check(key in known, f"unknown key service.{key}")
         default = ServiceSettings.__dataclass_fields__[key].default
@@ -119,7 +124,7 @@ def settings_from_dict(data: dict[str, Any]) -> ServiceSettings:
     _check(zs.mode in ("peer", "client", "router"), f"zenoh.mode must be peer, client or "
            f"router (got {zs.mode!r})")
     _check(zs.lease > 0, f"zenoh.lease must be > 0 s (got {zs.lease})")
-    s = ServiceSettings(zenoh=zs, **service)
+    s = ServiceSettings(zenoh=zs, hardware=dict(hardware), **service)
     _check(bool(s.rig) and "/" not in s.rig and "*" not in s.rig,
            f"service.rig must be a plain name (got {s.rig!r})")
     _check(s.staleness > 0, f"service.staleness must be > 0 s (got {s.staleness})")
@@ -139,7 +144,7 @@ def load_service_file(path: Path) -> tuple[ServiceSettings, Config]:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
     settings = settings_from_dict(data)
-    case = {k: v for k, v in data.items() if k not in ("service", "zenoh")}
+    case = {k: v for k, v in data.items() if k not in ("service", "zenoh", "hardware")}
     return settings, from_dict(case)
 
 

@@ -310,7 +310,7 @@ def build_parser() -> argparse.ArgumentParser:
     from rthm import delayproxy, replay, rigcheck
     from rthm.identify_cli import add_parser as add_identify_parser
     from rthm.logtools import add_parser as add_log_parsers
-    from rthm.rig import faulhaber_emulator, frontend_emulator
+    from rthm.rig import emulated, faulhaber_emulator, frontend_emulator
 
     add_identify_parser(sub)
     replay.add_parser(sub)
@@ -319,6 +319,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_log_parsers(sub)
     faulhaber_emulator.add_parser(sub)
     frontend_emulator.add_parser(sub)
+    emulated.add_parser(sub)
 
     sp = sub.add_parser("bench", help="benchmarks that print figures")
     sp.add_argument("what", choices=("mil", "latency"))

@@ -26,6 +26,7 @@ launcher exits non-zero naming it.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import shutil
@@ -46,6 +47,13 @@ import zenoh
 from rthm import messages
 from rthm.bus import SERVICE_NAMES, ZenohSettings, settings_from_dict
 from rthm.config import Config, ConfigError, to_toml
+from rthm.rig.hardware import (
+    VIRTUAL,
+    HardwareConfig,
+    calibration_overrides,
+    hardware_from_dict,
+    require_ports,
+)
 
 
 @dataclass(frozen=True)
@@ -74,6 +82,8 @@ class Deployment:
     lease: float = 1.0
     # [settings.SERVICE] tables ("*" for every service): service settings, under --service-set
     settings: dict[str, dict[str, Any]] = field(default_factory=dict)
+    # [hardware]: the rig backend the rig service runs (no table: the virtual rig)
+    hardware: HardwareConfig = VIRTUAL
 
     def all_services(self) -> list[str]:
         return [s for h in self.hosts.values() for s in h.services]
@@ -129,11 +139,16 @@ def load_deployment(path: Path) -> Deployment:
                               f"{', '.join(SERVICE_NAMES)}, or \"*\" for all)")
         if not isinstance(table, dict):
             raise ConfigError(f"{path}: settings.{name} must be a table of service settings")
+    hardware = VIRTUAL
+    if "hardware" in data:
+        hardware = hardware_from_dict(data["hardware"], base=path.parent)
+        if hardware.backend == "serial":
+            require_ports(hardware)
     return Deployment(
         rig=str(dep.get("rig", "lab")), orchestrator=orchestrator, mode=mode,
         hub=str(z.get("hub", "tcp/127.0.0.1:7447")), router=bool(z.get("router", False)),
         hosts=hosts, lease=float(z.get("lease", 1.0)),
-        settings={k: dict(v) for k, v in settings.items()},
+        settings={k: dict(v) for k, v in settings.items()}, hardware=hardware,
     )
 
 
@@ -179,7 +194,10 @@ def _service_file(
         "listen": [host.listen] if dep.mode == "peer" else [],
         "lease": dep.lease,
     }
-    text = to_toml({"service": service, "zenoh": zen}, comments=False) + to_toml(config.to_dict())
+    tables: dict[str, Any] = {"service": service, "zenoh": zen}
+    if name == "rig" and dep.hardware != VIRTUAL:
+        tables["hardware"] = dataclasses.asdict(dep.hardware)
+    text = to_toml(tables, comments=False) + to_toml(config.to_dict())
     path = out / "services" / f"{name}.toml"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(text)
@@ -214,6 +232,8 @@ class Launcher:
         self.stopped = threading.Event()
         self.latest: dict[str, dict[str, Any]] = {}
         self.control_seq = 0
+        self.problem: str | None = None  # what ended the test early
+        self.ended_at = math.nan  # rig time of that end
 
     # -- processes -------------------------------------------------------------------------
     def _spawn(self, members: tuple[str, ...], paths: list[Path]) -> None:
@@ -432,6 +452,7 @@ class Launcher:
             time.sleep(0.1)
         self._control(control, "estop" if problem else "stop", clock())
         if problem:
+            self.problem, self.ended_at = problem, clock()
             print(f"\nrthm launch: {problem}; stopped the test", file=sys.stderr)
         key = self._process_of("actuation")
         if key == "actuation":  # its own process ends after the disable
@@ -556,12 +577,17 @@ def collect(out: Path, config: Config, case: str) -> Any:
     sig["force_ff"] = on_grid("motor_cmd", "force_ff")
     sig["force_meas"] = on_grid("predicted", "force_meas")
     sig["force_hat"] = on_grid("predicted", "force_hat")
-    sig["force_true"] = on_grid("truth", "tension", interp=True)
+    # the virtual rig knows the true state; hardware only what its sensors say, so there the
+    # KPIs judge the estimates (x̂_P of the bias observer, the force ring's force)
+    has_truth = "truth" in streams
+    sig["force_true"] = on_grid("truth", "tension", interp=True) if has_truth \
+        else on_grid("predicted", "force_meas")
     sig["theta_w"] = on_grid("predicted", "theta_w")
     sig["theta_w_pred"] = on_grid("predicted", "theta_w_pred")
     sig["theta_M_cmd"] = on_grid("motor_cmd", "angle")
     sig["theta_M"] = on_grid("predicted", "theta_M")
-    sig["x_P"] = on_grid("truth", "x_P", interp=True)
+    sig["x_P"] = on_grid("truth", "x_P", interp=True) if has_truth \
+        else on_grid("predicted", "x_P_hat")
     sig["x_P_hat"] = on_grid("predicted", "x_P_hat")
     sig["x_us"] = on_grid("state", "x_us")
     sig["horizon"] = on_grid("predicted", "horizon")
@@ -596,7 +622,10 @@ def collect(out: Path, config: Config, case: str) -> Any:
             "max": float(np.nanmax(lat)),
             "age_median": float(np.nanmedian(sig["age"])),
         }
-    cmd_delay = on_grid("truth", "cmd_delay", interp=True)
+    result.kpis["physical_state"] = "true (virtual rig)" if has_truth \
+        else "estimated (x_P_hat, force ring)"
+    cmd_delay = on_grid("truth", "cmd_delay", interp=True) if has_truth \
+        else on_grid("drive", "cmd_delay", interp=True)
     if np.isfinite(cmd_delay).any():
         result.kpis["command_delay"] = {
             "median": float(np.nanmedian(cmd_delay)),
@@ -610,7 +639,8 @@ def cmd_launch(args: Any) -> int:
     from rthm.output import write_run
 
     dep = load_deployment(Path(args.deployment))
-    sets = list(args.set)
+    # the bench's identified values first, so that --set still has the last word
+    sets = [*calibration_overrides(dep.hardware), *args.set]
     if args.duration is not None:
         sets.append(f"run.duration={args.duration}")
     name, config = resolve(args.case, sets)
@@ -639,8 +669,10 @@ def cmd_launch(args: Any) -> int:
         print(f"rthm launch: moved the previous raw log to {previous}", file=sys.stderr)
     launcher = Launcher(dep, host, config, out, startup=args.startup, service_settings=extra)
     code = launcher.run(config.run.duration)
-    if code != 0 or not launcher.orchestrating:
+    if not launcher.orchestrating:
         return code
+    if code != 0:
+        return _report_incomplete(launcher, out, config, name, code, report=not args.no_report)
     result = collect(out, config, name)
     report = write_run(result, out, report=not args.no_report)
     from rthm.cli import _summary_lines
@@ -657,9 +689,36 @@ def cmd_launch(args: Any) -> int:
     if "command_delay" in result.kpis:
         cd = result.kpis["command_delay"]
         print(f"  {'sample -> motor command median':<34} {1e3 * cd['median']:.1f} ms")
+    if result.kpis.get("physical_state", "").startswith("estimated"):
+        print(f"  {'physical state':<34} {result.kpis['physical_state']}: hardware has no "
+              "truth stream")
     if report is not None:
         print(f"report: {report}")
     return 0
+
+
+def _report_incomplete(launcher: Launcher, out: Path, config: Config, name: str, code: int,
+                       *, report: bool) -> int:
+    """After a test a fault ended: the report of what was logged, marked incomplete (the
+    cause and the rig time it ended at). ``code`` is returned whatever happens here."""
+    from rthm.output import write_run
+
+    if launcher.problem is None:
+        return code  # it never started: there is nothing to report
+    ended = {"cause": launcher.problem, "t": launcher.ended_at}
+    try:
+        short = dataclasses.replace(config.run, duration=max(
+            config.loop.period * 8, min(config.run.duration, launcher.ended_at)))
+        result = collect(out, dataclasses.replace(config, run=short), name)
+    except (ConfigError, ValueError, OSError) as exc:
+        print(f"rthm launch: no report of the incomplete run: {exc}", file=sys.stderr)
+        return code
+    result.kpis["ended"] = ended
+    path = write_run(result, out, report=report)
+    print(f"rthm launch: incomplete run ({launcher.problem}, at rig time "
+          f"{launcher.ended_at:.2f} s): report of the data up to then: {path or out}",
+          file=sys.stderr)
+    return code
 
 
 def _first_difference(a: Any, b: Any, key: str = "") -> tuple[str, Any, Any] | None:

@@ -77,6 +77,15 @@ STREAMS: dict[str, Stream] = {
             _f("cmd_delay", "s", "rig time at which the newest motor command arrived minus the "
                "sample time it carries (sample → motor target)", -10.0, 10.0),
         ), reliable=False),
+        Stream("drive", "rig", "hardware only: the motion controller's newest acknowledged "
+               "target; `t` is the sample time of the motor command it carried", (
+            _f("cmd_delay", "s", "acknowledgement of the target (LA + M answered) on the rig "
+               "clock minus `t` (sample → target at the controller)", -10.0, 10.0),
+            _f("batch_time", "s", "write to last answer of that command batch (LA, M, POS) on "
+               "the serial line", 0.0, 10.0),
+            _f("position", "rad", "motor output-shaft angle read back (POS)", -1e6, 1e6),
+            _f("position_age", "s", "age of that read-back when published", -10.0, 10.0),
+        ), reliable=False),
         Stream("state", "sensing", "calibrated measurements at the loop period", (
             _f("theta_e", "rad", "encoder wheel angle", -1e6, 1e6),
             _f("x_us", "m", "ultrasound position of the mass", -10.0, 10.0),

@@ -59,8 +59,7 @@ from rthm.blocks.observers import BiasObserver
 from rthm.config import Config, ConfigError, from_dict, load_toml, parse_override
 from rthm.loop import Actuation, Estimation, Measurement, Sensing, initial_tension
 from rthm.output import write_csv
-from rthm.rig.interface import SensorFrame
-from rthm.rig.virtual import calibration_of, rest_position
+from rthm.rig.interface import SensorFrame, calibration_of, rest_position
 
 REPLAYABLE = ("predictor", "observer", "controller")
 """Sections a replay may change: the rest (rig, loop, load...) made the recording."""

@@ -394,6 +394,16 @@ def _signals_table(result: RunResult) -> str:
     return f"<table><tr><th>signal</th><th>unit</th><th>in</th></tr>{rows}</table>"
 
 
+def _ended_html(kpis: Mapping[str, Any]) -> list[str]:
+    """A run a fault ended: what happened, and until when its data is complete."""
+    ended = kpis.get("ended")
+    if not isinstance(ended, Mapping):
+        return []
+    return [f'<p class="note"><strong>Incomplete run:</strong> {html.escape(str(ended["cause"]))}'
+            f" (stopped at rig time {_number(float(ended['t']))} s; the data below ends there)."
+            "</p>"]
+
+
 def write_report(result: RunResult, out_dir: Path) -> Path:
     """Write the figures of a run and a self-contained ``report.html`` into ``out_dir``.
 
@@ -463,6 +473,7 @@ def write_report(result: RunResult, out_dir: Path) -> Path:
         f'<p class="meta">rthm {html.escape(__version__)} · {n} samples · '
         f"{_number(duration)} s at {_number(fs)} Hz · "
         f"{'with' if result.baseline else 'no'} baseline</p>",
+        *_ended_html(result.kpis),
         "<h2>Key performance indicators</h2>",
         _kpi_table(result.kpis),
         "<h2>Results</h2>",

@@ -31,7 +31,8 @@ the noise in SI units)::
 ``--emulate`` runs the same check against the two emulators on pseudo-terminals, fed by one
 virtual rig in real time (:class:`EmulatedRig`), so it needs no hardware. The module also holds
 the small adapters that put the FAULHABER driver in a model-in-the-loop run
-(:class:`CommandTime`, :class:`TimedMotor`, :func:`motion_controller_emulator`).
+(:class:`CommandTime`, :class:`TimedMotor`; the emulator is
+:func:`rthm.rig.emulated.motion_controller_emulator`).
 """
 
 from __future__ import annotations
@@ -43,28 +44,24 @@ import math
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import TracebackType
 from typing import Any
 
 import numpy as np
 
 from rthm import subcommands
 from rthm.config import Config, ConfigError, from_dict, load_toml
+from rthm.rig.emulated import EmulatedRig
 from rthm.rig.faulhaber import (
-    DEFAULT_GEAR_RATIO,
-    DEFAULT_INCREMENTS_PER_REV,
     FaulhaberError,
     FaulhaberMCBL,
 )
-from rthm.rig.faulhaber_emulator import FaulhaberEmulator
-from rthm.rig.frontend import DEFAULT_BAUDRATE, FrontEndError, SensorFrontEnd
-from rthm.rig.frontend_emulator import FrontEndEmulator
-from rthm.rig.interface import MotorBackend
-from rthm.rig.virtual import VirtualRig, calibration_of
+from rthm.rig.frontend import FrontEndError, SensorFrontEnd
+from rthm.rig.hardware import HardwareConfig, hardware_from_dict
+from rthm.rig.interface import MotorBackend, calibration_of
 
 READ_PERIOD = 0.01
 """Period of the sensor reads of the check [s] (the front-end streams faster)."""
@@ -73,74 +70,13 @@ POS_EVERY = 10
 
 
 # -- configuration ------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class HardwareConfig:
-    """The ``[hardware]`` table: where the rig's devices are and how far the check may move."""
-
-    motor_port: str = ""
-    sensor_port: str = ""
-    motor_baudrate: int = 9600
-    sensor_baudrate: int = DEFAULT_BAUDRATE
-    motor_timeout: float = 0.2
-    sensor_timeout: float = 0.1
-    node: int = -1  # node prefix of the motion controller's commands; < 0: none
-    increments_per_rev: int = DEFAULT_INCREMENTS_PER_REV
-    gear_ratio: float = DEFAULT_GEAR_RATIO
-    move: float = 0.05
-    move_limit: float = 0.2
-    tolerance: float = 0.002
-    settle_time: float = 2.0
-
-
-_POSITIVE = {"motor_baudrate", "sensor_baudrate", "motor_timeout", "sensor_timeout",
-             "increments_per_rev", "gear_ratio", "move_limit", "tolerance", "settle_time"}
-
-
-def hardware_from_dict(data: Mapping[str, Any]) -> HardwareConfig:
-    """Validate a ``[hardware]`` table; one :class:`ConfigError` line naming the key if bad."""
-    if not isinstance(data, Mapping):
-        raise ConfigError(f"[hardware] must be a table (got {data!r})")
-    known = {f.name: f for f in dataclasses.fields(HardwareConfig)}
-    values: dict[str, Any] = {}
-    for key, value in data.items():
-        f = known.get(key)
-        if f is None:
-            raise ConfigError(f"unknown key hardware.{key} (known: {', '.join(known)})")
-        kind = f.type if isinstance(f.type, str) else f.type.__name__
-        if kind == "str":
-            if not isinstance(value, str):
-                raise ConfigError(f"hardware.{key} must be a string (got {value!r})")
-        elif kind == "int":
-            if isinstance(value, bool) or not isinstance(value, int):
-                raise ConfigError(f"hardware.{key} must be an integer (got {value!r})")
-        else:
-            if isinstance(value, bool) or not isinstance(value, int | float) or not (
-                math.isfinite(value)
-            ):
-                raise ConfigError(f"hardware.{key} must be a finite number (got {value!r})")
-            value = float(value)
-        if key in _POSITIVE and not value > 0:
-            raise ConfigError(f"hardware.{key} must be > 0 (got {value!r})")
-        values[key] = value
-    hw = HardwareConfig(**values)
-    if hw.node > 255:
-        raise ConfigError(f"hardware.node must be 0..255, or < 0 for none (got {hw.node})")
-    if hw.move == 0.0 or abs(hw.move) > hw.move_limit:
-        raise ConfigError(f"hardware.move must be non-zero and within hardware.move_limit = "
-                          f"{hw.move_limit:g} rad (got {hw.move:g})")
-    if hw.tolerance >= abs(hw.move):
-        raise ConfigError(f"hardware.tolerance must be < |hardware.move| = {abs(hw.move):g} rad "
-                          f"(got {hw.tolerance:g}): the move could not be told from no move")
-    return hw
-
-
 def load_check_config(path: Path) -> tuple[HardwareConfig, Config]:
     """``[hardware]`` and the rig configuration (the other tables) of a rig-check file."""
     data = dict(load_toml(path))
     hardware = data.pop("hardware", None)
     if hardware is None:
         raise ConfigError(f"{path}: no [hardware] table (motor_port, sensor_port, ...)")
-    return hardware_from_dict(hardware), from_dict(data)
+    return hardware_from_dict(hardware, base=path.parent), from_dict(data)
 
 
 # -- the driver in a model-in-the-loop run ------------------------------------------------------
@@ -173,61 +109,6 @@ class TimedMotor:
     def command(self, angle: float, t: float) -> None:
         self.clock.t = t
         self.drive.command(angle, t)
-
-
-def motion_controller_emulator(
-    rig: VirtualRig,
-    clock: Callable[[], float],
-    *,
-    increments_per_rev: int = DEFAULT_INCREMENTS_PER_REV,
-    gear_ratio: float = DEFAULT_GEAR_RATIO,
-) -> FaulhaberEmulator:
-    """An MCBL 3006 S emulator (not started) that moves ``rig``'s motor model.
-
-    ``M`` becomes ``rig.command(θ_target, clock())``, ``POS`` answers the rig's motor angle,
-    ``EN``/``DI`` enable and disable the rig's motor.
-    """
-    return FaulhaberEmulator(
-        on_target=lambda angle: rig.command(angle, clock()),
-        position=lambda: rig.state.theta_M,
-        on_enable=rig.enable, on_disable=rig.disable,
-        increments_per_rev=increments_per_rev, gear_ratio=gear_ratio,
-    )
-
-
-class EmulatedRig:
-    """Both emulators on pseudo-terminals, fed by one virtual rig in real time (``--emulate``).
-
-    The sensor front-end emulator advances the rig's physics frame by frame (1 kHz by default)
-    and streams its sensors; the motion-controller emulator commands the rig's motor at the
-    rig's current time. :attr:`hardware` is the given ``[hardware]`` table with the two pty
-    paths as ports. ``with`` starts and stops both.
-    """
-
-    def __init__(self, config: Config, hardware: HardwareConfig, *, seed: int = 0,
-                 rate: float = 1000.0, tension: float = 2.0) -> None:
-        self.rig = VirtualRig(config.rig, seed=seed, duration=3600.0, tension=tension)
-        rig = self.rig
-        self.motion = motion_controller_emulator(
-            rig, lambda: rig.state.t, increments_per_rev=hardware.increments_per_rev,
-            gear_ratio=hardware.gear_ratio)
-        self.frontend = FrontEndEmulator(rig, rate=rate, seed=seed)
-        self.hardware = dataclasses.replace(hardware, motor_port="", sensor_port=self.frontend.path)
-
-    def __enter__(self) -> EmulatedRig:
-        self.motion.start()
-        self.hardware = dataclasses.replace(self.hardware, motor_port=self.motion.path)
-        self.frontend.start()
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.frontend.stop()
-        self.motion.stop()
 
 
 # -- the check ----------------------------------------------------------------------------------

@@ -124,9 +124,10 @@ def test_a_strangers_client_decodes_every_stream(case_one: dict[str, object]) ->
     assert isinstance(summary, dict)
     assert summary["n_problems"] == 0, summary["problems"]
     documented = set(summary["documented"])
-    assert documented == {"sense", "truth", "state", "predicted", "force_ref", "motor_cmd",
-                          "latency", "control"}
-    assert set(summary["counts"]) == documented, summary["counts"]
+    assert documented == {"sense", "truth", "drive", "state", "predicted", "force_ref",
+                          "motor_cmd", "latency", "control"}
+    # the virtual rig publishes truth; only hardware publishes drive
+    assert set(summary["counts"]) == documented - {"drive"}, summary["counts"]
 
 
 def test_distributed_agrees_with_mil_at_the_measured_latency(case_one: dict[str, object]) -> None:

@@ -581,6 +581,7 @@ def test_emulate_faulhaber_command(tmp_path: Path) -> None:
             proc.wait()
     assert proc.returncode == 0
     assert "counters: commands=8 errors=0 dropped=0" in out
+    assert "characters: received=" in out  # spent at the default 9600 baud
     assert not link.exists()
 
 

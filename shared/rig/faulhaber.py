@@ -5,8 +5,8 @@ The controller speaks ASCII (communication manual; thesis 7.3.2 and Table B.3). 
 (``POS``) answer a value ending in CR LF; in answer mode ``ANSW2`` every other command is
 acknowledged with ``OK``. Errors come back as ``Unknown command``, ``Invalid parameter``,
 ``Command not available`` or, asynchronously, ``Overtemperature – drive disabled``. The link is
-9600 baud, 8N1, with Xon/Xoff for rapid sequences. The thesis used ``EN``, ``DI``, ``LA``, ``LR``,
-``M`` and ``HO``, plus ``POS`` to read the position back.
+8N1 at 9600 baud (``BAUD`` goes up to 115200), with Xon/Xoff for rapid sequences. The thesis
+used ``EN``, ``DI``, ``LA``, ``LR``, ``M`` and ``HO``, plus ``POS`` to read the position back.
 
 Units. The controller counts increments of the motor shaft; the driver speaks output-shaft
 radians::
@@ -32,9 +32,39 @@ been called, SIGTERM/SIGINT. A service with its own shutdown logic calls
 ``install_signal_handlers(exit=False)`` and watches ``shutdown_requested``: the handler has
 already sent ``DI`` when the event is set, and a second signal forces the process out.
 
-Timing. ``command()`` writes ``LA<n>`` and ``M`` in one write and reads both acknowledgements.
-At 9600 baud that is about 20 characters, ≈ 21 ms of line time alone (10 bits a character) —
-more than the 20 ms loop period; the controller's ``BAUD`` setting (up to 115200) shortens it.
+Timing. ``command()`` writes ``LA<n>`` and ``M`` in one write and blocks until both are
+acknowledged. A loop thread pipelines instead: ``submit(θ)`` writes ``LA<n>``, ``M`` and
+(``read_position``) ``POS`` in one write and returns at once, ``poll()`` reads whatever answers
+have arrived without blocking and checks them (``read_back``, ``acknowledged_at``,
+``batch_time``); while answers are outstanding (``busy``) ``submit()`` writes nothing and returns
+False, so the caller keeps its newest target for the next tick. Every blocking method first
+waits for a submitted batch's answers and raises what ``poll()`` would raise on them;
+``disable()`` alone does not wait (the answers become owed).
+
+RS232 is full duplex and every character is 10 bits (8N1). A command line of n characters
+(CR included) is received n·10/baud after its first byte can start (when it is written, or when
+the previous line is in); the controller then executes it and sends the answer (CR LF included)
+on the other line as soon as that line is free. ``line_time()`` gives a batch's duration under
+this model (``transmission_end`` is the one step of it, which the emulator spends in real time).
+For ``LA-123456``, ``M`` (answers ``OK``, ``OK``) and ``POS`` (answer ``-123456``) [ms]:
+
+    ======  ======  ===========  =====================
+    baud    LA+M    LA+M+POS     fits a period of
+    ======  ======  ===========  =====================
+    9600    18.75   28.13        20 ms: LA+M only
+    19200   9.38    14.06        20 ms; 10 ms: LA+M
+    38400   4.69    7.03         20 ms and 10 ms
+    57600   3.13    4.69         20 ms and 10 ms
+    115200  1.56    2.34         20 ms and 10 ms
+    ======  ======  ===========  =====================
+
+(18 and 27 character times: the answers' line is the bottleneck; the commands' characters
+overlap them.)
+
+With a 20 ms period ``LA``+``M`` alone fits at 9600 baud, only just, and leaves nothing for
+``POS``; ``LA``+``M``+``POS`` needs 19200 baud, and a 10 ms period needs 38400 (19200 for
+``LA``+``M`` alone, tightly). ``set_baudrate()`` (``BAUD``) switches controller and port;
+the constructor's ``set_baudrate`` does it right after connecting.
 This module holds no rthm algorithm; the actuation service owns limits, rates and lifecycle.
 """
 
@@ -48,6 +78,7 @@ import re
 import signal
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from types import FrameType, TracebackType
@@ -65,6 +96,10 @@ DEFAULT_ANGLE_LIMITS = (-2.0 * math.pi, 2.0 * math.pi)
 clock spring by F·r/k_s ≈ 2.9 rad, and θ_M follows the wheel (8.2)."""
 POSITION_RANGE = (-1_800_000_000, 1_800_000_000)
 """Admissible ``LA``/``LR`` arguments [increments] (a 32-bit position with headroom)."""
+BAUDRATES = (1200, 2400, 4800, 9600, 19200, 38400, 57600, 115200)
+"""Line speeds the ``BAUD`` command accepts [bit/s]."""
+CHARACTER_BITS = 10
+"""Bits on the line per character, 8N1: start bit, 8 data bits, stop bit."""
 
 OK = "OK"
 UNKNOWN_COMMAND = "Unknown command"
@@ -171,6 +206,58 @@ def classify_error(answer: str) -> type[FaulhaberRejected] | None:
     return _ERROR_ANSWERS.get(norm)
 
 
+# -- line time --------------------------------------------------------------------------------
+def transmission_end(busy_until: float, ready: float, characters: int,
+                     baudrate: int | None) -> float:
+    """When ``characters`` characters ready at ``ready`` [s] are through one direction of the line.
+
+    The line sends one character after another and is busy until ``busy_until`` [s]::
+
+        t_end = max(ready, busy_until) + characters·10/baud
+
+    (8N1: ``CHARACTER_BITS`` bits a character). ``baudrate`` None: no line time. ``t_end`` is
+    also the time the line is busy until afterwards.
+    """
+    start = max(ready, busy_until)
+    if baudrate is None:
+        return start
+    return start + characters * CHARACTER_BITS / baudrate
+
+
+def line_time(commands: Sequence[str], answers: Sequence[str], baudrate: int) -> float:
+    """Duration [s] of a pipelined batch on the full-duplex line, from its write to its last answer.
+
+    ``commands`` are written together (each without its CR, e.g. ``"LA-123456"``); each is
+    received once its characters are in, after the previous command's (``t_rx,k``), executed
+    then, and ``answers[k]`` (without CR LF) is sent once it is executed and the previous answer
+    is out::
+
+        t_rx,k = max(0, t_rx,k−1) + (len(command_k) + 1)·10/baud
+        t_tx,k = max(t_rx,k, t_tx,k−1) + (len(answer_k) + 2)·10/baud
+
+    The result is ``t_tx`` of the last answer. One answer per command (``ANSW2``).
+    """
+    if baudrate <= 0:
+        raise ValueError(f"baudrate must be > 0 (got {baudrate!r})")
+    rx = tx = 0.0
+    for command, answer in zip(commands, answers, strict=True):
+        rx = transmission_end(rx, 0.0, len(command.encode()) + 1, baudrate)  # command + CR
+        tx = transmission_end(tx, rx, len(answer.encode()) + 2, baudrate)  # answer + CR LF
+    return tx
+
+
+@dataclass(slots=True)
+class _Awaited:
+    """One answer still due from a ``submit()`` batch (or owed by a failed exchange)."""
+
+    name: str  # command, with its node prefix
+    query: bool  # an integer answer is expected, not OK
+    written: float  # monotonic time of the batch's write [s]
+    deadline: float  # monotonic time after which it is overdue [s]
+    owed: bool = False  # its batch failed: discard the answer when it comes
+    target: int | None = None  # set on the M that starts this target [increments]
+
+
 def _is_url(port: str) -> bool:
     return "://" in port
 
@@ -187,7 +274,9 @@ class FaulhaberMCBL:
     Parameters
     ----------
     port : device path or pyserial URL
-    baudrate : line speed [bit/s] (controller default 9600; 8 data bits, no parity, 1 stop bit)
+    baudrate : line speed to connect at [bit/s] (controller default 9600; 8N1)
+    set_baudrate : after connecting, switch controller and port to this speed (``BAUD``; one
+        of ``BAUDRATES``), e.g. connect at 9600 and run at 115200
     timeout : how long to wait for each answer [s]
     node : node number prefixed to every command (None: no prefix)
     increments_per_rev : controller increments per motor revolution
@@ -201,6 +290,7 @@ class FaulhaberMCBL:
         port: str,
         *,
         baudrate: int = 9600,
+        set_baudrate: int | None = None,
         timeout: float = 0.1,
         node: int | None = None,
         increments_per_rev: int = DEFAULT_INCREMENTS_PER_REV,
@@ -215,6 +305,8 @@ class FaulhaberMCBL:
             raise ValueError(f"timeout must be finite and > 0 s (got {timeout!r})")
         if node is not None and not 0 <= node <= 255:
             raise ValueError(f"node must be 0..255 (got {node!r})")
+        if set_baudrate is not None and set_baudrate not in BAUDRATES:
+            raise ValueError(f"set_baudrate must be one of {BAUDRATES} (got {set_baudrate!r})")
         self.port = port
         self.timeout = timeout
         self.node = node
@@ -222,16 +314,28 @@ class FaulhaberMCBL:
         self.angle_limits = (float(lo), float(hi))
         self.enabled = False
         self.shutdown_requested = threading.Event()
-        self.counters = {"commands": 0, "timeouts": 0, "rejected": 0, "discarded": 0}
+        self.counters = {"commands": 0, "timeouts": 0, "rejected": 0, "discarded": 0,
+                         "busy": 0, "not_enabled": 0}
         self.round_trip = math.nan  # duration of the last exchange [s]
+        self.read_back: tuple[float, float] | None = None
+        """(angle [rad], monotonic time its ``POS`` answer was read [s]) of the last submit."""
+        self.batch_time = math.nan
+        """Seconds from a submitted batch's write to its last answer (the last complete one)."""
+        self.acknowledged_at = math.nan
+        """Monotonic time [s] the ``OK`` to the last submitted ``M`` was read."""
         self._prefix = "" if node is None else str(node)
         self._lock = threading.RLock()
         self._owed = 0  # answers still due from exchanges that failed
+        self._pending: deque[_Awaited] = deque()  # answers due from submit(), oldest first
+        self._rx = b""  # what was read after the last complete answer line
+        self._baudrate = baudrate
         self._target: int | None = None  # last started target [increments]
         self._restore_signals: Callable[[], None] | None = None
         self._serial: serial.SerialBase | None = self._open(port, baudrate, xonxoff)
         try:
             self._connect()
+            if set_baudrate is not None and set_baudrate != baudrate:
+                self.set_baudrate(set_baudrate)
         except BaseException:
             # the drive may still be enabled from an earlier session: a last, unchecked DI
             with contextlib.suppress(serial.SerialException, OSError):
@@ -311,6 +415,9 @@ class FaulhaberMCBL:
             except ValueError:  # not in the main thread: leave the handlers to the process
                 log.warning("%s: signal handlers not restored (not the main thread)", self.port)
         with self._lock:
+            self._pending.clear()
+            self._owed = 0
+            self._rx = b""
             if self._serial is not None:
                 self._serial.close()
                 self._serial = None
@@ -318,6 +425,11 @@ class FaulhaberMCBL:
     @property
     def is_open(self) -> bool:
         return self._serial is not None
+
+    @property
+    def baudrate(self) -> int:
+        """The port's line speed [bit/s] (the controller's, once ``set_baudrate()`` is done)."""
+        return self._baudrate
 
     def _safe_disable(self, why: str) -> bool:
         """Attempt ``DI``; log instead of raising (exit paths). True if acknowledged."""
@@ -375,17 +487,21 @@ class FaulhaberMCBL:
         """Deactivate the drive (``DI``); safe to call in any state.
 
         ``DI`` is written before anything else (no waiting for answers owed by a failed
-        command); the first ``OK`` within the timeout acknowledges it.
+        command or by a ``submit()`` batch in transit: they become owed too); the first ``OK``
+        within the timeout acknowledges it.
         """
         name = self._prefix + "DI"
         with self._lock:
             self.enabled = False
             ser = self._require_open(name)
-            owed, self._owed = self._owed, 0
-            self._discard_pending(name, check=False)
+            owed = self._owed + len(self._pending)
+            self._owed = 0
+            self._pending.clear()
+            if owed == 0:  # else what is waiting is owed answers, to be read in order below
+                self._discard_pending(name, check=False)
             start = time.monotonic()
             self._write(ser, [name])
-            self._owed = 1
+            self._owed = owed + 1
             while True:
                 answer = self._read_answer(ser, name, overtemperature_raises=False)
                 kind = classify_error(answer)
@@ -393,8 +509,8 @@ class FaulhaberMCBL:
                     break
                 if kind is FaulhaberOvertemperature:
                     continue  # asynchronous, and the drive is off anyway: DI's answer is due
-                if kind is not None and owed > 0:  # a late error answer to a failed command
-                    owed -= 1
+                if owed > 0 and (kind is not None or _INTEGER.fullmatch(answer)):
+                    owed -= 1  # a late error or position owed by an earlier command
                     self._note_discarded(answer.encode(), None)
                     continue
                 self._owed = 0
@@ -414,6 +530,79 @@ class FaulhaberMCBL:
         n = self._target_increments(angle, "target")
         self._exchange([f"LA{n}", "M"])
         self._target = n
+
+    # -- pipelining (a loop thread) -----------------------------------------------------------
+    def submit(self, angle: float, *, read_position: bool = True) -> bool:
+        """Write ``LA<n>``, ``M`` (and ``POS``) in one write without waiting; True if written.
+
+        ``angle`` [rad] is checked as in ``command()`` (``ValueError``, nothing written). Nothing
+        is written, and False returned, while answers of an earlier batch are outstanding
+        (``busy``: ``counters["busy"]``), while another thread is in a blocking method, or when
+        the drive is not enabled (``counters["not_enabled"]``); the caller keeps its newest
+        target and tries again next tick. The answers are read and checked by ``poll()``.
+        """
+        n = self._target_increments(angle, "target")
+        if not self._lock.acquire(blocking=False):
+            return False  # another thread's exchange: it reads this driver's answers
+        try:
+            self._adopt_owed(time.monotonic())
+            if self._pending:
+                self.counters["busy"] += 1
+                return False
+            if not self.enabled:
+                self.counters["not_enabled"] += 1
+                return False
+            la, m, pos = (self._prefix + c for c in (f"LA{n}", "M", "POS"))
+            names = [la, m, pos] if read_position else [la, m]
+            ser = self._require_open(la)
+            self._discard_pending(la, check=True)  # nothing is owed: what waits is stray
+            start = time.monotonic()
+            self._write(ser, names)
+            deadline = start + self.timeout
+            self._pending.extend([
+                _Awaited(la, query=False, written=start, deadline=deadline),
+                _Awaited(m, query=False, written=start, deadline=deadline, target=n),
+            ])
+            if read_position:
+                self._pending.append(_Awaited(pos, query=True, written=start, deadline=deadline))
+            return True
+        finally:
+            self._lock.release()
+
+    def poll(self) -> None:
+        """Read the answers that have arrived, without blocking, and check them.
+
+        Each answer line is matched to the oldest one due and checked as a blocking exchange
+        checks it: an error answer raises its ``FaulhaberRejected`` subclass, an asynchronous
+        overtemperature ``FaulhaberOvertemperature`` (the drive is then disabled), anything
+        else unexpected ``FaulhaberProtocolError``; the rest of a failed batch is discarded
+        when it comes. ``POS`` sets ``read_back``; ``M``'s ``OK`` sets ``acknowledged_at``; the
+        last answer of a batch sets ``batch_time``. An answer still missing ``timeout`` after
+        its write raises ``FaulhaberTimeout``; a failed port ``FaulhaberPortError``. Returns at
+        once if another thread holds the driver (its exchange reads the answers).
+        """
+        if not self._lock.acquire(blocking=False):
+            return
+        try:
+            self._adopt_owed(time.monotonic())
+            self._collect(self._require_open(None), block=False)
+        finally:
+            self._lock.release()
+
+    def drain(self) -> None:
+        """Block until no answer is outstanding, processing them as ``poll()`` does.
+
+        Raises what ``poll()`` raises; waits at most about twice ``timeout``.
+        """
+        with self._lock:
+            self._adopt_owed(time.monotonic())
+            if self._pending:
+                self._collect(self._require_open(None), block=True)
+
+    @property
+    def busy(self) -> bool:
+        """True while answers are outstanding (``submit()`` then writes nothing)."""
+        return bool(self._pending) or self._owed > 0
 
     # -- further commands ---------------------------------------------------------------------
     def load_absolute(self, angle: float) -> None:
@@ -459,6 +648,35 @@ class FaulhaberMCBL:
             self._target = n
         return self.scale.to_angle(n)
 
+    def set_baudrate(self, baudrate: int) -> None:
+        """Switch the controller and the port to ``baudrate`` [bit/s] (``BAUD``), then ``POS``.
+
+        ``baudrate`` must be one of ``BAUDRATES`` (else ``ValueError``, nothing written). The
+        controller acknowledges ``BAUD`` at the old speed; then the open port is switched and a
+        ``POS`` query checks the link at the new one (``FaulhaberTimeout`` naming the port and
+        both speeds if it does not answer).
+        """
+        if baudrate not in BAUDRATES:
+            raise ValueError(f"{self.port}: baudrate must be one of {BAUDRATES} "
+                             f"(got {baudrate!r})")
+        name = f"{self._prefix}BAUD{baudrate}"
+        with self._lock:
+            old = self._baudrate
+            self._exchange([f"BAUD{baudrate}"])
+            ser = self._require_open(name)
+            try:
+                ser.baudrate = baudrate  # pyserial reconfigures an open port at once
+            except (serial.SerialException, OSError, ValueError) as exc:
+                raise self._port_failure(name, exc) from None
+            self._baudrate = baudrate
+            try:
+                self.position()
+            except FaulhaberTimeout as exc:
+                raise FaulhaberTimeout(
+                    f"{exc}, after switching from {old} to {baudrate} baud (is the controller "
+                    f"at another speed?)", command=exc.command, port=self.port) from None
+            log.info("%s: line speed %d baud (was %d)", self.port, baudrate, old)
+
     def send(self, command: str, *, query: bool = False) -> str:
         """Send one raw command (commissioning: ``BAUD``, ``ENCRES``…) and return its answer.
 
@@ -487,10 +705,12 @@ class FaulhaberMCBL:
             raise ValueError(f"{self.port}: motor {what} {n} increments is out of range")
         return n
 
-    def _require_open(self, name: str) -> serial.SerialBase:
+    def _require_open(self, name: str | None) -> serial.SerialBase:
+        """The open port; ``name``: the command that cannot be sent (None: reading answers)."""
         if self._serial is None:
-            raise FaulhaberPortError(f"MCBL 3006 S port {self.port!r} is closed ({name!r} not "
-                                     f"sent)", command=name, port=self.port)
+            what = f"{name!r} not sent" if name else "answers not read"
+            raise FaulhaberPortError(f"MCBL 3006 S port {self.port!r} is closed ({what})",
+                                     command=name, port=self.port)
         return self._serial
 
     def _exchange(self, commands: Sequence[str], *, query: bool = False) -> list[str]:
@@ -498,6 +718,8 @@ class FaulhaberMCBL:
         names = [self._prefix + c for c in commands]
         with self._lock:
             ser = self._require_open(names[0])
+            if self._pending:  # a submitted batch's answers come first
+                self._collect(ser, block=True)
             self._settle(ser, names[0])
             start = time.monotonic()
             self._write(ser, names)
@@ -522,16 +744,25 @@ class FaulhaberMCBL:
         self._owed = 0
         self._discard_pending(name, check=True)
 
-    def _discard_pending(self, name: str, *, check: bool) -> None:
+    def _discard_pending(self, name: str, *, check: bool) -> int:
+        """Discard what was read or is waiting; the number of answers discarded.
+
+        An overtemperature message is not counted (it answers no command); with ``check`` it
+        raises ``FaulhaberOvertemperature``.
+        """
         ser = self._require_open(name)
         try:
             waiting = ser.in_waiting
-            junk = ser.read(waiting) if waiting else b""
+            junk = self._rx + (ser.read(waiting) if waiting else b"")
         except (serial.SerialException, OSError) as exc:
             raise self._port_failure(name, exc) from None
+        self._rx = b""
+        answers = 0
         for line in junk.split(b"\n"):
             if line.strip(b"\r\x11\x13 "):
+                answers += classify_error(self._decode(line)) is not FaulhaberOvertemperature
                 self._note_discarded(line, name if check else None)
+        return answers
 
     def _note_discarded(self, raw: bytes, name: str | None) -> None:
         text = self._decode(raw)
@@ -559,11 +790,111 @@ class FaulhaberMCBL:
             raise self._port_failure(names[0], exc) from None
 
     def _readline(self, ser: serial.SerialBase, name: str) -> bytes:
+        """The next line (ending in LF unless the timeout ran out), after what ``poll()`` kept."""
+        if b"\n" in self._rx:
+            line, _, self._rx = self._rx.partition(b"\n")
+            return line + b"\n"
         try:
             raw: bytes = ser.read_until(b"\n")
         except (serial.SerialException, OSError) as exc:
             raise self._port_failure(name, exc) from None
+        raw, self._rx = self._rx + raw, b""
         return raw
+
+    # -- answers to submitted batches ---------------------------------------------------------
+    def _awaited_name(self) -> str | None:
+        return self._pending[0].name if self._pending else None
+
+    def _adopt_owed(self, now: float) -> None:
+        """Answers owed by failed exchanges become awaited (and discarded), for one timeout."""
+        for _ in range(self._owed):
+            self._pending.append(_Awaited("", query=False, written=now,
+                                          deadline=now + self.timeout, owed=True))
+        self._owed = 0
+
+    def _collect(self, ser: serial.SerialBase, *, block: bool) -> None:
+        """Read and check submitted answers; ``block``: until none is outstanding."""
+        while True:
+            wait = block and bool(self._pending) and b"\n" not in self._rx
+            lines = self._take_lines(ser, wait=wait)
+            now = time.monotonic()
+            for i, raw in enumerate(lines):
+                try:
+                    self._absorb(raw, now)
+                except FaulhaberError:
+                    # keep the rest for the next call (a failed batch's answers, discarded then)
+                    self._rx = b"".join(line + b"\n" for line in lines[i + 1:]) + self._rx
+                    raise
+            self._expire(now)
+            if not (block and self._pending):
+                return
+
+    def _take_lines(self, ser: serial.SerialBase, *, wait: bool) -> list[bytes]:
+        """Complete lines read so far; ``wait``: for one line, up to the port timeout."""
+        try:
+            if wait:
+                data = ser.read_until(b"\n")
+            else:
+                waiting = ser.in_waiting
+                data = ser.read(waiting) if waiting else b""
+        except (serial.SerialException, OSError) as exc:
+            raise self._port_failure(self._awaited_name(), exc) from None
+        *lines, self._rx = (self._rx + data).split(b"\n")
+        return lines
+
+    def _absorb(self, raw: bytes, now: float) -> None:
+        """Check one answer line read at ``now`` against the oldest answer due."""
+        text = self._decode(raw)
+        if not text:
+            return
+        if classify_error(text) is FaulhaberOvertemperature:  # asynchronous: answers nothing
+            name = self._awaited_name()
+            self.enabled = False
+            self.counters["rejected"] += 1
+            self._fail_batch(now)
+            during = f"while {name!r} was outstanding" if name else "unprompted"
+            raise FaulhaberOvertemperature(f"MCBL 3006 S on {self.port}: {text!r} ({during})",
+                                           command=name, port=self.port, answer=text)
+        if not self._pending or self._pending[0].owed:
+            if self._pending:
+                self._pending.popleft()
+            self._note_discarded(raw, None)
+            return
+        due = self._pending.popleft()
+        try:
+            answer = self._check(text, due.name, query=due.query)
+        except FaulhaberError:
+            self._fail_batch(now)
+            raise
+        if due.query:
+            self.read_back = (self.scale.to_angle(int(answer)), now)
+        if due.target is not None:
+            self.acknowledged_at = now
+            self._target = due.target
+        if not self._pending:
+            self.batch_time = self.round_trip = now - due.written
+
+    def _fail_batch(self, now: float) -> None:
+        """The rest of a failed batch is discarded when it comes (for one more timeout)."""
+        for due in self._pending:
+            due.owed = True
+            due.deadline = max(due.deadline, now + self.timeout)
+
+    def _expire(self, now: float) -> None:
+        """Raise ``FaulhaberTimeout`` for an overdue answer; stop waiting for owed ones."""
+        if not self._pending or now <= self._pending[0].deadline:
+            return
+        due = self._pending[0]
+        if due.owed:
+            while self._pending and self._pending[0].owed and now > self._pending[0].deadline:
+                self._pending.popleft()
+            return
+        self.counters["timeouts"] += 1
+        partial = f" (partial answer {self._rx!r})" if self._rx else ""
+        self._fail_batch(now)
+        raise FaulhaberTimeout(
+            f"MCBL 3006 S on {self.port}: no answer to {due.name!r} within {self.timeout:g} s"
+            f"{partial}", command=due.name, port=self.port)
 
     def _read_answer(
         self, ser: serial.SerialBase, name: str, *, overtemperature_raises: bool = True
@@ -615,6 +946,7 @@ class FaulhaberMCBL:
             f"MCBL 3006 S on {self.port}: unexpected answer {answer!r} to {name!r} "
             f"(expected {expected})", command=name, port=self.port)
 
-    def _port_failure(self, name: str, exc: BaseException) -> FaulhaberPortError:
-        return FaulhaberPortError(f"MCBL 3006 S port {self.port!r} failed during {name!r}: {exc}",
+    def _port_failure(self, name: str | None, exc: BaseException) -> FaulhaberPortError:
+        during = f"during {name!r}" if name else "while polling"
+        return FaulhaberPortError(f"MCBL 3006 S port {self.port!r} failed {during}: {exc}",
                                   command=name, port=self.port)

@@ -7,7 +7,8 @@ as on the rig:
 
 - ``[node]COMMAND[argument]`` + CR; spaces ignored, case-insensitive, LF and Xon/Xoff ignored.
   A command whose node prefix names another node is ignored (not answered).
-- ``EN``, ``DI``, ``LA<n>``, ``LR<n>``, ``M``, ``HO[n]``, ``POS``, ``ANSW<0|1|2>``.
+- ``EN``, ``DI``, ``LA<n>``, ``LR<n>``, ``M``, ``HO[n]``, ``POS``, ``ANSW<0|1|2>``,
+  ``BAUD<n>`` (n one of ``BAUDRATES``; acknowledged at the old speed, then the line runs at n).
 - Answer modes (as we read the manual): queries (``POS``) are answered in every mode,
   ``value`` CR LF; error strings are always sent; ``ANSW2`` also acknowledges every other command
   with ``OK``; asynchronous messages (overtemperature) are sent in ``ANSW1`` and ``ANSW2``.
@@ -19,6 +20,18 @@ as on the rig:
 - Faults: ``stall()`` (nothing is executed or answered), ``delay_answers(seconds)``,
   ``drop_next(n)`` (the next n answers are not sent; the commands are executed).
 
+Line time. With a ``baudrate`` the emulator spends the line's time in real time (a pty moves
+bytes at once), on two independent lines as RS232 is full duplex, with the driver's model
+(``transmission_end``, ``line_time``): a character takes 10/baud s (8N1); a command line is
+complete, and is then executed (and logged), when its last character is in, its characters
+following the previous line's; its answer is sent when it is executed and the answers before it
+are out, and written to the pty when its last character would arrive (a writer thread paces
+the answers to absolute deadlines while the next command executes). ``LA1000``, ``M``, ``POS``
+written at once are executed after 7, 9 and 13 character times and answered at 11, 15 and 15 +
+len(position) + 2. ``delay_answers`` delays an answer's start. Without a ``baudrate`` nothing
+takes line time (``BAUD`` is then accepted but changes nothing). ``line_rate`` is the current
+speed, ``characters`` counts what was received and sent.
+
 Positions. The emulator counts increments relative to home, ``n = n_abs − n_home`` with
 ``n_abs = round(θ·N_rev·i / 2π)`` of the motor model's output-shaft angle θ (same
 ``ShaftScale`` as the driver). ``M`` calls ``on_target(θ_target)`` with the absolute angle of the
@@ -29,7 +42,8 @@ loaded target; ``POS`` answers from ``position()``. Wired to the virtual rig::
                       on_enable=rig.enable, on_disable=rig.disable)
 
 Without callables the emulator owns a ``FirstOrderMotor`` (dead time and lag of
-``RigConfig``) advanced by wall time, as ``rthm emulate faulhaber`` runs it.
+``RigConfig``) advanced by wall time, as ``rthm emulate faulhaber`` runs it; that command's
+``--baud`` (default 9600; 0: no line time) sets the line speed at power-up.
 """
 
 from __future__ import annotations
@@ -53,6 +67,7 @@ from types import FrameType, TracebackType
 from rthm import subcommands
 from rthm.config import RigConfig
 from rthm.rig.faulhaber import (
+    BAUDRATES,
     DEFAULT_GEAR_RATIO,
     DEFAULT_INCREMENTS_PER_REV,
     INVALID_PARAMETER,
@@ -62,11 +77,12 @@ from rthm.rig.faulhaber import (
     POSITION_RANGE,
     UNKNOWN_COMMAND,
     ShaftScale,
+    transmission_end,
 )
 
 _COMMAND = re.compile(r"(\d*)([A-Z]+)(.*)")
 _INTEGER = re.compile(r"[+-]?\d+")
-_KNOWN = frozenset({"EN", "DI", "LA", "LR", "M", "HO", "POS", "ANSW"})
+_KNOWN = frozenset({"EN", "DI", "LA", "LR", "M", "HO", "POS", "ANSW", "BAUD"})
 
 
 @dataclass(frozen=True)
@@ -150,6 +166,7 @@ class FaulhaberEmulator:
     answer_mode : answer mode at power-up (0, 1 or 2)
     motor : lag model for standalone mode (no callables; default ``RigConfig()``'s)
     clock : time source of the standalone motor [s]
+    baudrate : line speed at power-up [bit/s], one of ``BAUDRATES`` (None: no line time)
     """
 
     def __init__(
@@ -165,7 +182,10 @@ class FaulhaberEmulator:
         answer_mode: int = 0,
         motor: MotorLag | None = None,
         clock: Callable[[], float] = time.monotonic,
+        baudrate: int | None = None,
     ) -> None:
+        if baudrate is not None and baudrate not in BAUDRATES:
+            raise ValueError(f"baudrate must be one of {BAUDRATES} or None (got {baudrate!r})")
         if (on_target is None) != (position is None):
             raise ValueError("give both on_target and position, or neither (standalone motor)")
         if answer_mode not in (0, 1, 2):
@@ -188,6 +208,7 @@ class FaulhaberEmulator:
         self.enabled = False
         self.overtemperature = False
         self.counters = {"commands": 0, "errors": 0, "dropped": 0}
+        self.characters = {"received": 0, "sent": 0}  # on the line, CR LF and spaces included
         self._log: list[str] = []
         self._home = 0  # n_abs of the home position [increments]
         self._loaded: int | None = None  # loaded target, relative to home [increments]
@@ -195,10 +216,17 @@ class FaulhaberEmulator:
         self._stalled = False
         self._delay = 0.0
         self._drop = 0
-        self._cond = threading.Condition()
-        self._write_lock = threading.Lock()
+        self._cond = threading.Condition()  # the controller's state and log
+        # the TX line: its speed, when it is free, the answers in transit; taken before _cond
+        self._tx = threading.Condition()
+        self._baud = baudrate
+        self._rx_free = -math.inf  # when the last character received is in [s, monotonic]
+        self._tx_free = -math.inf  # when the last answer sent is out [s, monotonic]
+        self._outbox: deque[tuple[float, bytes]] = deque()  # (due, answer), due ascending
+        self._new_rate: int | None = None  # BAUD executed: the speed after its answer
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._writer: threading.Thread | None = None
         self._master = -1
         self._slave = -1
         self._wake_r = -1
@@ -218,7 +246,10 @@ class FaulhaberEmulator:
         self._stop.clear()
         self._thread = threading.Thread(target=self._serve, name=f"faulhaber-emulator {self.path}",
                                         daemon=True)
+        self._writer = threading.Thread(target=self._write_answers,
+                                        name=f"faulhaber-emulator-tx {self.path}", daemon=True)
         self._thread.start()
+        self._writer.start()
         return self
 
     def stop(self) -> None:
@@ -227,8 +258,13 @@ class FaulhaberEmulator:
             return
         self._stop.set()
         os.write(self._wake_w, b"x")
+        with self._tx:
+            self._tx.notify_all()
         self._thread.join(timeout=5.0)
-        self._thread = None
+        if self._writer is not None:
+            self._writer.join(timeout=5.0)
+        self._thread = self._writer = None
+        self._outbox.clear()
         for fd in (self._master, self._slave, self._wake_r, self._wake_w):
             with contextlib.suppress(OSError):
                 os.close(fd)
@@ -251,7 +287,8 @@ class FaulhaberEmulator:
         self._stalled = stalled
 
     def delay_answers(self, seconds: float) -> None:
-        """Delay every answer by ``seconds`` (0 to stop)."""
+        """Delay every answer by ``seconds`` (0 to stop); commands still execute on arrival,
+        and the answers keep their order on the line."""
         if not (math.isfinite(seconds) and seconds >= 0.0):
             raise ValueError(f"delay must be finite and >= 0 s (got {seconds!r})")
         self._delay = seconds
@@ -269,7 +306,7 @@ class FaulhaberEmulator:
             self.overtemperature = True
             self._set_enabled(False)
         if self.answer_mode >= 1:
-            self._send(OVERTEMPERATURE)
+            self._transmit(OVERTEMPERATURE, time.monotonic())
 
     def clear_overtemperature(self) -> None:
         """The drive has cooled down: ``EN`` is accepted again."""
@@ -287,32 +324,59 @@ class FaulhaberEmulator:
         with self._cond:
             return self._cond.wait_for(lambda: predicate(self._log), timeout)
 
+    @property
+    def line_rate(self) -> int | None:
+        """The line speed now [bit/s] (None: no line time)."""
+        return self._baud
+
     def position_increments(self) -> int:
         """The position ``POS`` would answer [increments, relative to home]."""
         return self.scale.to_increments(self._position()) - self._home
 
     # -- serving ------------------------------------------------------------------------------
     def _serve(self) -> None:
-        buffer = b""
+        """Receive command lines; execute each when its last character is in."""
+        partial = b""
+        received: deque[tuple[float, bytes]] = deque()  # (complete at, line), in order
         while not self._stop.is_set():
+            timeout = None
+            if received:
+                timeout = max(0.0, received[0][0] - time.monotonic())
             try:
-                ready, _, _ = select.select([self._master, self._wake_r], [], [])
+                ready, _, _ = select.select([self._master, self._wake_r], [], [], timeout)
             except (OSError, ValueError):
                 return
             if self._wake_r in ready:
                 return
-            try:
-                data = os.read(self._master, 4096)
-            except BlockingIOError:
-                continue
-            except OSError:  # EIO: nobody holds the slave (cannot happen while we hold it)
-                return
-            buffer += data.replace(b"\n", b"").replace(b"\x11", b"").replace(b"\x13", b"")
-            *lines, buffer = buffer.split(b"\r")
-            for line in lines:
-                self._receive(line)
+            if self._master in ready:
+                try:
+                    data = os.read(self._master, 4096)
+                except BlockingIOError:
+                    data = b""
+                except OSError:  # EIO: nobody holds the slave (cannot happen while we hold it)
+                    return
+                if data:
+                    partial = self._arrive(data, time.monotonic(), partial, received)
+            now = time.monotonic()
+            while received and received[0][0] <= now:
+                complete, line = received.popleft()
+                self._receive(line, complete)
 
-    def _receive(self, raw: bytes) -> None:
+    def _arrive(self, data: bytes, now: float, partial: bytes,
+                received: deque[tuple[float, bytes]]) -> bytes:
+        """Bytes read at ``now``: queue each line at the time its CR is in; the unfinished rest."""
+        self.characters["received"] += len(data)
+        *lines, rest = data.split(b"\r")
+        for chunk in lines:
+            self._rx_free = transmission_end(self._rx_free, now, len(chunk) + 1, self._baud)
+            received.append((self._rx_free, _clean(partial + chunk)))
+            partial = b""
+        if rest:
+            self._rx_free = transmission_end(self._rx_free, now, len(rest), self._baud)
+        return partial + rest
+
+    def _receive(self, raw: bytes, complete: float) -> None:
+        """Execute one received line, complete at ``complete`` [s], and send its answer."""
         text = raw.decode("ascii", errors="replace")
         line = "".join(text.split()).upper()
         if not line:
@@ -325,26 +389,56 @@ class FaulhaberEmulator:
                 self.counters["dropped"] += 1
                 return
             answer = self._execute(line)
-            if answer is None:
-                return
-            if answer not in (OK,) and not _INTEGER.fullmatch(answer):
-                self.counters["errors"] += 1
-            if self._drop > 0:
-                self._drop -= 1
-                self.counters["dropped"] += 1
-                return
-        if self._delay > 0.0 and self._stop.wait(self._delay):
-            return
-        self._send(answer)
-
-    def _send(self, answer: str) -> None:
-        data = (answer + "\r\n").encode("utf-8")
-        with self._write_lock:
-            try:
-                os.write(self._master, data)
-            except OSError:  # nobody reads and the buffer is full, or the pty is closed
-                with self._cond:
+            new_rate, self._new_rate = self._new_rate, None
+            if answer is not None:
+                if answer != OK and not _INTEGER.fullmatch(answer):
+                    self.counters["errors"] += 1
+                if self._drop > 0:
+                    self._drop -= 1
                     self.counters["dropped"] += 1
+                    answer = None
+            delay = self._delay
+        if answer is not None:
+            self._transmit(answer, complete + delay)
+        if new_rate is not None:
+            with self._tx:  # after BAUD's answer, which goes out at the old speed
+                if self._baud is not None:
+                    self._baud = new_rate
+
+    def _transmit(self, answer: str, ready: float) -> None:
+        """Send ``answer`` + CR LF once the TX line is free after ``ready`` [s, monotonic]."""
+        data = (answer + "\r\n").encode("utf-8")
+        with self._tx:
+            due = transmission_end(self._tx_free, ready, len(data), self._baud)
+            self._tx_free = due
+            if not self._outbox and due <= time.monotonic():
+                self._write(data)  # nothing in transit: no line time, or late already
+            else:
+                self._outbox.append((due, data))
+                self._tx.notify_all()
+
+    def _write_answers(self) -> None:
+        """The TX line: write each answer when its last character would have arrived."""
+        with self._tx:
+            while not self._stop.is_set():
+                if not self._outbox:
+                    self._tx.wait()
+                    continue
+                due, data = self._outbox[0]
+                wait = due - time.monotonic()
+                if wait > 0.0:
+                    self._tx.wait(wait)  # woken early by a stop or a new answer: look again
+                    continue
+                self._outbox.popleft()
+                self._write(data)
+
+    def _write(self, data: bytes) -> None:
+        """Write an answer to the pty (holding ``_tx``)."""
+        try:
+            self.characters["sent"] += os.write(self._master, data)
+        except OSError:  # nobody reads and the buffer is full, or the pty is closed
+            with self._cond:
+                self.counters["dropped"] += 1
 
     def _set_enabled(self, enabled: bool) -> None:
         self.enabled = enabled
@@ -377,6 +471,11 @@ class FaulhaberEmulator:
                 return INVALID_PARAMETER
             self.answer_mode = value
             return OK if value == 2 else None
+        if name == "BAUD":
+            if value not in BAUDRATES:
+                return INVALID_PARAMETER
+            self._new_rate = value  # applied once the answer is on its way
+            return ack
         if name in ("EN", "DI", "M") and value is not None:
             return INVALID_PARAMETER
         if name == "EN":
@@ -413,6 +512,11 @@ class FaulhaberEmulator:
         return ack
 
 
+def _clean(line: bytes) -> bytes:
+    """A received line without the LF and Xon/Xoff the controller ignores."""
+    return line.replace(b"\n", b"").replace(b"\x11", b"").replace(b"\x13", b"")
+
+
 # -- CLI: ``rthm emulate faulhaber`` ------------------------------------------------------------
 def add_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add ``emulate faulhaber`` (reusing an ``emulate`` command another module added)."""
@@ -433,6 +537,9 @@ def add_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) 
                     help=f"motor dead time [s] (default {rig.motor_dead_time:g})")
     sp.add_argument("--lag", type=float, default=rig.motor_lag,
                     help=f"motor first-order lag [s] (default {rig.motor_lag:g})")
+    sp.add_argument("--baud", type=int, choices=(0, *BAUDRATES), default=9600,
+                    help="line speed at power-up [bit/s], spent in real time (default 9600; "
+                         "0: no line time)")
     sp.add_argument("--link", help="also make this symlink to the device (removed at exit)")
     sp.set_defaults(func=cmd_emulate_faulhaber)
 
@@ -458,19 +565,23 @@ def cmd_emulate_faulhaber(args: argparse.Namespace) -> int:
         emulator = FaulhaberEmulator(
             increments_per_rev=args.increments_per_rev, gear_ratio=args.gear_ratio,
             node=args.node, answer_mode=args.answer_mode,
-            motor=MotorLag(dead_time=args.dead_time, lag=args.lag))
+            motor=MotorLag(dead_time=args.dead_time, lag=args.lag),
+            baudrate=args.baud or None)
         with emulator:
             if link:
                 if os.path.islink(link):
                     os.unlink(link)  # a stale link from an earlier run
                 os.symlink(emulator.path, link)
             print(emulator.path, flush=True)
-            print(f"MCBL 3006 S emulator on {emulator.path}; Ctrl-C or SIGTERM to stop",
-                  file=sys.stderr, flush=True)
+            speed = f"{args.baud} baud" if args.baud else "no line time"
+            print(f"MCBL 3006 S emulator on {emulator.path} ({speed}); Ctrl-C or SIGTERM to "
+                  f"stop", file=sys.stderr, flush=True)
             while not stop.wait(0.2):
                 pass
         counters = " ".join(f"{k}={v}" for k, v in emulator.counters.items())
         print(f"counters: {counters}", flush=True)
+        characters = " ".join(f"{k}={v}" for k, v in emulator.characters.items())
+        print(f"characters: {characters}", flush=True)
         return 0
     finally:
         if link:

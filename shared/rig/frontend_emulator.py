@@ -210,6 +210,8 @@ class FrontEndEmulator:
         os.set_blocking(self._master, False)
         self.path = os.ttyname(self._slave)
         self._closed = False
+        self.paused = False  # a stalled microcontroller: samples taken, nothing sent
+        self._unplugged = False
 
     @property
     def alive(self) -> bool:
@@ -232,17 +234,32 @@ class FrontEndEmulator:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
-        if not self._closed:
-            self._closed = True
+        with self._lock:
+            if not self._closed:
+                self._closed = True
+                if not self._unplugged:
+                    os.close(self._master)
+                    os.close(self._slave)
+
+    def unplug(self) -> None:
+        """The cable is pulled: the pty goes away (its client sees a lost port) while the
+        source keeps being sampled, so a rig's physics behind it runs on."""
+        with self._lock:
+            if self._closed or self._unplugged:
+                return
+            self._unplugged = True
             os.close(self._master)
             os.close(self._slave)
 
     def _write(self, data: bytes) -> None:
-        try:
-            n = os.write(self._master, data) if data else 0
-        except BlockingIOError:
-            n = 0
-        self.overflow_bytes += len(data) - n
+        with self._lock:  # never a write to a descriptor unplug() or stop() has closed
+            if self.paused or self._unplugged or self._closed:
+                return
+            try:
+                n = os.write(self._master, data) if data else 0
+            except BlockingIOError:
+                n = 0
+            self.overflow_bytes += len(data) - n
 
     def _run(self) -> None:
         period = 1.0 / self.rate

@@ -10,6 +10,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Protocol
 
+from rthm.blocks.calibration import SensorCalibration
+from rthm.config import RigConfig
+
 
 @dataclass(frozen=True)
 class SensorFrame:
@@ -54,3 +57,24 @@ class MotorBackend(Protocol):
         ``t`` is the rig time at which the command leaves the controller.
         """
         ...
+
+
+def calibration_of(rig: RigConfig) -> SensorCalibration:
+    """The sensor calibration of a rig configuration (7.1-7.2): the thesis rig's by default,
+    the bench's once a ``[hardware]`` calibration file is overlaid on the configuration."""
+    return SensorCalibration(
+        encoder_ppr=rig.encoder_ppr,
+        encoder_ratio=rig.encoder_ratio,
+        force_cal_a=rig.force_cal_a,
+        force_cal_b=rig.force_cal_b,
+        us_distance=rig.us_distance,
+    )
+
+
+def rest_position(params: RigConfig, tension: float, *, attached: bool = True) -> float:
+    """Position of the mass at the start of a test: at rest under ``tension``, plus ``x0``
+    (x_eq = T/k_P; the encoder is referenced to it)."""
+    if params.mass_fixed:
+        return 0.0
+    x_eq = tension / params.k_P if attached else 0.0
+    return x_eq + params.x0

@@ -35,9 +35,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import signal
 
-from rthm.blocks.calibration import SensorCalibration
 from rthm.config import RigConfig
-from rthm.rig.interface import SensorFrame
+from rthm.rig.interface import SensorFrame, calibration_of, rest_position
 
 
 @dataclass(frozen=True)
@@ -53,25 +52,6 @@ class RigState:
     theta_e: float
     target: float
     tension: float
-
-
-def calibration_of(rig: RigConfig) -> SensorCalibration:
-    """The sensor calibration that matches a virtual rig configuration."""
-    return SensorCalibration(
-        encoder_ppr=rig.encoder_ppr,
-        encoder_ratio=rig.encoder_ratio,
-        force_cal_a=rig.force_cal_a,
-        force_cal_b=rig.force_cal_b,
-        us_distance=rig.us_distance,
-    )
-
-
-def rest_position(params: RigConfig, tension: float, *, attached: bool = True) -> float:
-    """Position of the mass at the start of a test: at rest under ``tension``, plus ``x0``."""
-    if params.mass_fixed:
-        return 0.0
-    x_eq = tension / params.k_P if attached else 0.0
-    return x_eq + params.x0
 
 
 def _ar2_gain(rho: float, c: float) -> float:

@@ -1,0 +1,430 @@
+"""The ``[hardware]`` table and the rig backends it selects (DESIGN §2, layer 2).
+
+A rig backend is the boundary to the rig: it gives raw sensor frames and takes motor targets,
+with a lifecycle in the spirit of ros2_control's hardware interfaces::
+
+    unconfigured --configure()--> inactive --activate()--> active
+         ^                          ^  |                    |
+         |                          |  +----deactivate()----+
+         +-------- close() ---------+
+    any exchange that fails --> error (the cause in ``error``; the drive is told to disable)
+
+``read(t)`` and ``write(angle, t)`` take the rig time of the tick (time is an argument, STYLE
+2). Two backends ship:
+
+``virtual``
+    the virtual rig's physics (:class:`~rthm.rig.virtual.VirtualRig`) in the backend's own
+    process, advanced to each read; it alone also gives ``truth`` (the true mass position and
+    wire tension, for KPIs).
+``serial``
+    the FAULHABER MCBL 3006 S (:mod:`rthm.rig.faulhaber`) and the sensor front-end
+    (:mod:`rthm.rig.frontend`) over serial ports: real hardware, or ``rthm emulate rig``'s two
+    pseudo-terminals with the virtual rig's physics behind them. Motor targets are pipelined
+    (``LA``, ``M`` and ``POS`` in one write, the answers collected on later ticks): the loop
+    never waits on the line, and a target that comes while the line is still busy replaces the
+    one waiting (the newest wins).
+
+A deployment selects one with its ``[hardware]`` table (no table: ``virtual``); see
+docs/hardware.md. ``calibration`` names a file written by ``rthm identify --write-config``
+whose ``[rig]`` (and ``[predictor]``) values the launcher puts into the case before anything
+starts, so that every service calibrates and predicts with the bench's identified values.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import tomllib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+from rthm.config import Config, ConfigError
+from rthm.rig.faulhaber import (
+    BAUDRATES,
+    DEFAULT_GEAR_RATIO,
+    DEFAULT_INCREMENTS_PER_REV,
+    FaulhaberError,
+    FaulhaberMCBL,
+)
+from rthm.rig.frontend import DEFAULT_BAUDRATE, FrontEndError, SensorFrontEnd
+from rthm.rig.interface import SensorFrame
+from rthm.rig.virtual import VirtualRig
+
+log = logging.getLogger("rthm.rig")
+
+BACKENDS = ("virtual", "serial")
+
+
+# -- configuration ------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class HardwareConfig:
+    """The ``[hardware]`` table: which backend, where its devices are, the calibration file,
+    and how far ``rthm rig check`` may move the motor.
+
+    ``motor_run_baudrate`` (0: keep ``motor_baudrate``) switches the motion controller's line
+    to that rate after connecting (``BAUD``), then the port; the controller keeps it until
+    power-off unless saved there, so the next connect tries ``motor_baudrate`` first.
+    """
+
+    backend: str = "serial"
+    motor_port: str = ""
+    sensor_port: str = ""
+    motor_baudrate: int = 9600
+    motor_run_baudrate: int = 0
+    sensor_baudrate: int = DEFAULT_BAUDRATE
+    motor_timeout: float = 0.2
+    sensor_timeout: float = 0.1
+    node: int = -1  # node prefix of the motion controller's commands; < 0: none
+    increments_per_rev: int = DEFAULT_INCREMENTS_PER_REV
+    gear_ratio: float = DEFAULT_GEAR_RATIO
+    calibration: str = ""  # TOML file from `rthm identify --write-config` ("" : none)
+    # soft limits of the motor target [rad, output shaft]: the motor follows the wheel (8.2),
+    # which turns x_P/r; the thesis' Case I/II reach 7.6/8.2 rad, so ±2 turns (0.63 m of wire
+    # at r = 0.05 m)
+    angle_min: float = -4.0 * math.pi
+    angle_max: float = 4.0 * math.pi
+    # rthm rig check's test move
+    move: float = 0.05
+    move_limit: float = 0.2
+    tolerance: float = 0.002
+    settle_time: float = 2.0
+
+
+VIRTUAL = HardwareConfig(backend="virtual")
+"""What a deployment without a ``[hardware]`` table runs on."""
+
+_POSITIVE = {"motor_baudrate", "sensor_baudrate", "motor_timeout", "sensor_timeout",
+             "increments_per_rev", "gear_ratio", "move_limit", "tolerance", "settle_time"}
+
+
+def hardware_from_dict(data: Mapping[str, Any], *, base: Path | None = None) -> HardwareConfig:
+    """Validate a ``[hardware]`` table; one :class:`ConfigError` line naming the key if bad.
+
+    A relative ``calibration`` path is taken relative to ``base`` (the folder of the file
+    that holds the table) and must exist.
+    """
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"[hardware] must be a table (got {data!r})")
+    known = {f.name: f for f in dataclasses.fields(HardwareConfig)}
+    values: dict[str, Any] = {}
+    for key, value in data.items():
+        f = known.get(key)
+        if f is None:
+            raise ConfigError(f"unknown key hardware.{key} (known: {', '.join(known)})")
+        kind = f.type if isinstance(f.type, str) else f.type.__name__
+        if kind == "str":
+            if not isinstance(value, str):
+                raise ConfigError(f"hardware.{key} must be a string (got {value!r})")
+        elif kind == "int":
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ConfigError(f"hardware.{key} must be an integer (got {value!r})")
+        else:
+            if isinstance(value, bool) or not isinstance(value, int | float) or not (
+                math.isfinite(value)
+            ):
+                raise ConfigError(f"hardware.{key} must be a finite number (got {value!r})")
+            value = float(value)
+        if key in _POSITIVE and not value > 0:
+            raise ConfigError(f"hardware.{key} must be > 0 (got {value!r})")
+        values[key] = value
+    hw = HardwareConfig(**values)
+    if hw.backend not in BACKENDS:
+        raise ConfigError(f"hardware.backend must be one of {', '.join(BACKENDS)} "
+                          f"(got {hw.backend!r})")
+    if not hw.angle_min < hw.angle_max:
+        raise ConfigError(f"hardware.angle_min must be < hardware.angle_max (got "
+                          f"{hw.angle_min:g}, {hw.angle_max:g})")
+    if hw.node > 255:
+        raise ConfigError(f"hardware.node must be 0..255, or < 0 for none (got {hw.node})")
+    for key in ("motor_baudrate", "motor_run_baudrate"):
+        rate = getattr(hw, key)
+        if not (rate in BAUDRATES or (key == "motor_run_baudrate" and rate == 0)):
+            raise ConfigError(f"hardware.{key} must be one of "
+                              f"{', '.join(map(str, BAUDRATES))} (got {rate})")
+    if hw.move == 0.0 or abs(hw.move) > hw.move_limit:
+        raise ConfigError(f"hardware.move must be non-zero and within hardware.move_limit = "
+                          f"{hw.move_limit:g} rad (got {hw.move:g})")
+    if hw.tolerance >= abs(hw.move):
+        raise ConfigError(f"hardware.tolerance must be < |hardware.move| = {abs(hw.move):g} rad "
+                          f"(got {hw.tolerance:g}): the move could not be told from no move")
+    if hw.calibration:
+        path = Path(hw.calibration)
+        if not path.is_absolute() and base is not None:
+            path = base / path
+        if not path.is_file():
+            raise ConfigError(f"hardware.calibration: no such file {path}")
+        hw = dataclasses.replace(hw, calibration=str(path.resolve()))
+    return hw
+
+
+def require_ports(hw: HardwareConfig) -> None:
+    """ConfigError unless both serial ports are given."""
+    for key in ("motor_port", "sensor_port"):
+        if not getattr(hw, key):
+            raise ConfigError(f"hardware.{key} is not set (the serial backend needs the motion "
+                              f"controller's and the sensor front-end's ports)")
+
+
+def calibration_overrides(hw: HardwareConfig) -> list[str]:
+    """The calibration file's values as ``key=value`` overrides (``rig.k_s=0.35``, ...).
+
+    The file is what ``rthm identify --write-config`` writes: ``[rig]`` and possibly
+    ``[predictor]`` tables of numbers.
+    """
+    if not hw.calibration:
+        return []
+    path = Path(hw.calibration)
+    try:
+        data = tomllib.loads(path.read_text())
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"hardware.calibration {path}: cannot read it: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"hardware.calibration {path}: not valid TOML: {exc}") from None
+    overrides = []
+    for section, table in data.items():
+        if section not in ("rig", "predictor") or not isinstance(table, dict):
+            raise ConfigError(f"hardware.calibration {path}: only [rig] and [predictor] "
+                              f"tables belong in a calibration file (found {section!r})")
+        for key, value in table.items():
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise ConfigError(f"hardware.calibration {path}: {section}.{key} must be a "
+                                  f"number (got {value!r})")
+            overrides.append(f"{section}.{key}={value!r}")
+    return overrides
+
+
+# -- backends -----------------------------------------------------------------------------------
+class BackendError(RuntimeError):
+    """The rig backend failed; the message names the device and what happened."""
+
+
+class RigBackend(Protocol):
+    """What the rig service (and any runner) needs of a rig (see the module docstring)."""
+
+    name: str
+    lifecycle: str
+    error: str | None
+
+    def configure(self) -> None: ...
+    def activate(self) -> None: ...
+    def read(self, t: float) -> SensorFrame: ...
+    def write(self, angle: float, t: float) -> None: ...
+    def deactivate(self) -> None: ...
+    def close(self) -> None: ...
+    def truth(self) -> dict[str, float] | None: ...
+    def drive(self) -> dict[str, float] | None: ...
+
+
+class VirtualBackend:
+    """The virtual rig as a backend: physics advanced to each read's rig time.
+
+    Rig time ``t`` of the first read is physics time 0. A target written at ``t`` counts from
+    then (never from before the physics' present), so the motor's dead time starts when the
+    command reached the rig.
+    """
+
+    name = "virtual"
+
+    def __init__(self, config: Config, *, seed: int, tension: float, attached: bool) -> None:
+        self.config = config
+        self.rig = VirtualRig(config.rig, seed=seed, tension=tension, attached=attached)
+        self.lifecycle = "unconfigured"
+        self.error: str | None = None
+        self.origin: float | None = None  # rig time at physics time 0
+        self.counters = {"refused": 0}
+
+    def configure(self) -> None:
+        self.lifecycle = "inactive"
+
+    def activate(self) -> None:
+        self.rig.enable()
+        self.lifecycle = "active"
+
+    def deactivate(self) -> None:
+        self.rig.disable()
+        if self.lifecycle == "active":
+            self.lifecycle = "inactive"
+
+    def read(self, t: float) -> SensorFrame:
+        if self.origin is None:
+            self.origin = t
+        self.rig.advance(max(self.rig.state.t, t - self.origin))
+        return self.rig.read(self.rig.state.t)
+
+    def write(self, angle: float, t: float) -> None:
+        origin = t if self.origin is None else self.origin
+        try:
+            self.rig.command(angle, max(self.rig.state.t, t - origin))
+        except ValueError:  # a non-finite target: refused, the motor keeps its last one
+            self.counters["refused"] += 1
+
+    def close(self) -> None:
+        self.rig.disable()
+        self.lifecycle = "unconfigured"
+
+    def truth(self) -> dict[str, float] | None:
+        s = self.rig.state
+        return {"x_P": s.x, "tension": s.tension, "theta_M": s.theta_M}
+
+    def drive(self) -> dict[str, float] | None:
+        return None
+
+
+class SerialBackend:
+    """FAULHABER MCBL 3006 S + sensor front-end over serial ports (see the module docstring).
+
+    ``clock`` gives the rig time of a monotonic instant (the service's clock), so that the
+    motor position read back and the acknowledgement of each target carry rig times.
+    """
+
+    name = "serial"
+
+    def __init__(self, hw: HardwareConfig, *, clock: Callable[[float], float]) -> None:
+        require_ports(hw)
+        self.hw = hw
+        self.clock = clock
+        self.lifecycle = "unconfigured"
+        self.error: str | None = None
+        self.motor: FaulhaberMCBL | None = None
+        self.frontend: SensorFrontEnd | None = None
+        self.position = 0.0  # motor angle read back [rad]
+        self.position_t = -math.inf  # rig time of that read-back
+        self._target: tuple[float, float] | None = None  # (angle, t) waiting for the line
+        self._in_flight: tuple[float, float] | None = None  # (angle, t) on the line
+        self._acknowledged: tuple[float, float] | None = None  # (t of the command, ack time)
+        self.counters = {"targets": 0, "sent": 0, "replaced": 0, "refused": 0}
+
+    def _fail(self, exc: BaseException) -> BackendError:
+        """Enter the error state, try a last DI, and give the error to raise."""
+        self.lifecycle = "error"
+        self.error = str(exc)
+        if self.motor is not None:
+            try:
+                self.motor.disable()
+            except (FaulhaberError, OSError):
+                pass  # the port is gone: nothing more can be said to the drive
+        return BackendError(self.error)
+
+    def configure(self) -> None:
+        hw = self.hw
+        try:
+            self.motor = FaulhaberMCBL(
+                hw.motor_port, baudrate=hw.motor_baudrate, timeout=hw.motor_timeout,
+                node=None if hw.node < 0 else hw.node, increments_per_rev=hw.increments_per_rev,
+                gear_ratio=hw.gear_ratio, angle_limits=(hw.angle_min, hw.angle_max),
+                set_baudrate=hw.motor_run_baudrate or None)
+            self.position = self.motor.position()
+            self.frontend = SensorFrontEnd(hw.sensor_port, baudrate=hw.sensor_baudrate,
+                                           timeout=hw.sensor_timeout)
+        except (FaulhaberError, FrontEndError) as exc:
+            self.close()
+            self.lifecycle = "error"
+            self.error = str(exc)
+            raise BackendError(str(exc)) from None
+        self.lifecycle = "inactive"
+
+    def activate(self) -> None:
+        assert self.motor is not None
+        try:
+            self.motor.enable()
+        except FaulhaberError as exc:
+            raise self._fail(exc) from None
+        self.lifecycle = "active"
+
+    def deactivate(self) -> None:
+        self._target = None
+        if self.motor is None or self.lifecycle == "error":
+            return
+        try:
+            self.motor.disable()
+        except FaulhaberError as exc:
+            raise self._fail(exc) from None
+        self.lifecycle = "inactive"
+
+    def _service(self) -> None:
+        """Collect the answers that came; put the waiting target on the line if it is free."""
+        motor = self.motor
+        assert motor is not None
+        try:
+            motor.poll()
+            if motor.read_back is not None:
+                angle, at = motor.read_back
+                self.position, self.position_t = angle, self.clock(at)
+            if not motor.busy and self._in_flight is not None:
+                if math.isfinite(motor.acknowledged_at):
+                    self._acknowledged = (self._in_flight[1], self.clock(motor.acknowledged_at))
+                self._in_flight = None
+            if self._target is not None and self.lifecycle == "active" and not motor.busy:
+                angle, _ = self._target
+                try:
+                    sent = motor.submit(angle, read_position=True)
+                except ValueError as exc:  # non-finite or beyond the soft limits: refused
+                    self._target = None
+                    self.counters["refused"] += 1
+                    if self.counters["refused"] == 1 or self.counters["refused"] % 1000 == 0:
+                        log.warning("rig: motor target refused (%d so far): %s",
+                                    self.counters["refused"], exc)
+                    return
+                if sent:
+                    self._in_flight, self._target = self._target, None
+                    self.counters["sent"] += 1
+        except FaulhaberError as exc:
+            raise self._fail(exc) from None
+
+    def read(self, t: float) -> SensorFrame:
+        if self.lifecycle == "error":
+            raise BackendError(self.error or "backend in error")
+        assert self.frontend is not None
+        self._service()
+        try:
+            frame = self.frontend.read(t)
+        except FrontEndError as exc:
+            raise self._fail(exc) from None
+        return dataclasses.replace(frame, motor_position=self.position)
+
+    def write(self, angle: float, t: float) -> None:
+        if self.lifecycle != "active":
+            return
+        if self._target is not None:
+            self.counters["replaced"] += 1
+        self.counters["targets"] += 1
+        self._target = (angle, t)
+        self._service()
+
+    def close(self) -> None:
+        for device in (self.motor, self.frontend):
+            if device is None:
+                continue
+            try:
+                device.close()  # the driver sends DI before it lets the port go
+            except (FaulhaberError, FrontEndError, OSError):
+                pass
+        self.motor = self.frontend = None
+        if self.lifecycle != "error":
+            self.lifecycle = "unconfigured"
+
+    def truth(self) -> dict[str, float] | None:
+        return None  # hardware knows only what its sensors say
+
+    def drive(self) -> dict[str, float] | None:
+        """The newest acknowledged target: the sample time it came from and its acknowledgement
+        on the rig clock, the line time of its batch, and the position read back."""
+        if self._acknowledged is None or self.motor is None:
+            return None
+        t_cmd, acked = self._acknowledged
+        return {"t_cmd": t_cmd, "acknowledged": acked,
+                "batch_time": float(getattr(self.motor, "batch_time", math.nan)),
+                "position": self.position, "position_t": self.position_t}
+
+
+def open_backend(hw: HardwareConfig, config: Config, *, seed: int, tension: float,
+                 attached: bool, clock: Callable[[float], float]) -> RigBackend:
+    """The backend ``hw.backend`` names, not yet configured."""
+    if hw.backend == "virtual":
+        return VirtualBackend(config, seed=seed, tension=tension, attached=attached)
+    if hw.backend == "serial":
+        return SerialBackend(hw, clock=clock)
+    raise ConfigError(f"hardware.backend {hw.backend!r} is not known ({', '.join(BACKENDS)})")
