@@ -296,6 +296,9 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     sp.add_argument("--service-set", action="append", default=[], metavar="SERVICE.KEY=VALUE",
                     help="service setting, e.g. estimation.fixed_horizon=true or *.staleness=0.2")
+    sp.add_argument("--set-hardware", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a key of the deployment's [hardware] table, e.g. "
+                         "motor_port=/tmp/rthm-motor (docs/hardware.md)")
     sp.add_argument("--startup", type=float, default=20.0,
                     help="seconds the services get to come up before rig time 0")
     sp.add_argument("--out", help="output directory (default runs/launch_CASE)")

@@ -89,7 +89,9 @@ class Deployment:
         return [s for h in self.hosts.values() for s in h.services]
 
 
-def load_deployment(path: Path) -> Deployment:
+def load_deployment(path: Path, hardware: dict[str, Any] | None = None) -> Deployment:
+    """A deployment file, checked whole; ``hardware`` overrides keys of its ``[hardware]``
+    table (``rthm launch --set-hardware``)."""
     try:
         data = tomllib.loads(path.read_text())
     except FileNotFoundError:
@@ -139,16 +141,19 @@ def load_deployment(path: Path) -> Deployment:
                               f"{', '.join(SERVICE_NAMES)}, or \"*\" for all)")
         if not isinstance(table, dict):
             raise ConfigError(f"{path}: settings.{name} must be a table of service settings")
-    hardware = VIRTUAL
-    if "hardware" in data:
-        hardware = hardware_from_dict(data["hardware"], base=path.parent)
-        if hardware.backend == "serial":
-            require_ports(hardware)
+    table = data.get("hardware")
+    if hardware:
+        table = {**(table if isinstance(table, dict) else {}), **hardware}
+    hardware_config = VIRTUAL
+    if table is not None:
+        hardware_config = hardware_from_dict(table, base=path.parent)
+        if hardware_config.backend == "serial":
+            require_ports(hardware_config)
     return Deployment(
         rig=str(dep.get("rig", "lab")), orchestrator=orchestrator, mode=mode,
         hub=str(z.get("hub", "tcp/127.0.0.1:7447")), router=bool(z.get("router", False)),
         hosts=hosts, lease=float(z.get("lease", 1.0)),
-        settings={k: dict(v) for k, v in settings.items()}, hardware=hardware,
+        settings={k: dict(v) for k, v in settings.items()}, hardware=hardware_config,
     )
 
 
@@ -638,7 +643,13 @@ def cmd_launch(args: Any) -> int:
     from rthm.cases import resolve
     from rthm.output import write_run
 
-    dep = load_deployment(Path(args.deployment))
+    hardware: dict[str, Any] = {}
+    for text in getattr(args, "set_hardware", []):
+        key, sep, raw = text.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"--set-hardware needs KEY=VALUE (got {text!r})")
+        hardware[key] = _toml_or_text(raw)
+    dep = load_deployment(Path(args.deployment), hardware)
     # the bench's identified values first, so that --set still has the last word
     sets = [*calibration_overrides(dep.hardware), *args.set]
     if args.duration is not None:
@@ -652,12 +663,10 @@ def cmd_launch(args: Any) -> int:
         svc, _, k = key.partition(".")
         if not k:
             raise ConfigError(f"--service-set needs SERVICE.key=value (got {text!r})")
-        try:
-            value = tomllib.loads(f"v = {raw}")["v"]
-        except tomllib.TOMLDecodeError:
-            value = raw
-        extra.setdefault(svc, {})[k] = value
+        extra.setdefault(svc, {})[k] = _toml_or_text(raw)
     extra = service_settings(dep, extra)  # before anything is written or moved
+    if host in dep.hosts and "rig" in dep.hosts[host].services:
+        check_ports(dep.hardware)
     out.mkdir(parents=True, exist_ok=True)
     old_log = out / "log"
     if old_log.exists() and any(old_log.glob("*.mcap")):
@@ -719,6 +728,26 @@ def _report_incomplete(launcher: Launcher, out: Path, config: Config, name: str,
           f"{launcher.ended_at:.2f} s): report of the data up to then: {path or out}",
           file=sys.stderr)
     return code
+
+
+def check_ports(hw: HardwareConfig) -> None:
+    """On the rig's host, before anything starts: the serial backend's device paths exist
+    (pyserial URLs such as ``socket://`` are left to the driver)."""
+    if hw.backend != "serial":
+        return
+    for key in ("motor_port", "sensor_port"):
+        port = getattr(hw, key)
+        if "://" not in port and not os.path.exists(port):
+            raise ConfigError(f"hardware.{key}: no such device {port} (is it plugged in? "
+                              f"`ls /dev/serial/by-id/`; or rehearse with `rthm emulate rig`)")
+
+
+def _toml_or_text(raw: str) -> Any:
+    """A command-line value: as TOML (numbers, booleans, quoted strings), else the text."""
+    try:
+        return tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        return raw
 
 
 def _first_difference(a: Any, b: Any, key: str = "") -> tuple[str, Any, Any] | None:
