@@ -62,6 +62,7 @@ class RigService(Service):
         self._acknowledged = -math.inf
         self._sample_of: dict[float, float] = {}  # arrival → sample time of recent commands
         self.enabled = False
+        self.latched = False  # the drive was disabled here: no enable for the rest of the run
         self.fault = ""
         self.state = "running"
 
@@ -100,6 +101,11 @@ class RigService(Service):
             arrived = self.commands.received_at - self.clock.epoch  # rig time
             self.cmd_delay = arrived - cmd["t"]
             if cmd["enabled"] and not self.enabled:
+                # enable only on the arm step (DESIGN §7), and never again after this service
+                # disabled the drive on its own: a late command must not re-enable it
+                if cmd["state"] != "armed" or self.latched:
+                    self.counters["enable_refused"] = self.counters.get("enable_refused", 0) + 1
+                    return
                 backend.activate()
                 self.enabled = True
             elif not cmd["enabled"] and self.enabled:
@@ -113,6 +119,7 @@ class RigService(Service):
         if self.enabled and time.monotonic() - self.commands.received_at > self.WATCHDOG:
             backend.deactivate()  # the actuation went silent: the drive does not hold on
             self.enabled = False
+            self.latched = True
             self.counters["watchdog"] = self.counters.get("watchdog", 0) + 1
 
     def _failed(self, cause: str) -> bool:
@@ -121,7 +128,9 @@ class RigService(Service):
         self.enabled = False
         self.crashed = True  # the process exits non-zero and the launcher names the cause
         self.state = "safe"
-        log.error("rig: hardware fault: %s (drive disabled)", cause)
+        told = "DI sent" if getattr(self.backend, "disabled_on_error", True) \
+            else "DI could not be sent: the drive holds its last target"
+        log.error("rig: hardware fault: %s (%s)", cause, told)
         return False
 
     def make_safe(self) -> None:
@@ -132,6 +141,12 @@ class RigService(Service):
             except BackendError as exc:
                 log.error("rig: could not disable the drive: %s", exc)
         self.enabled = False
+
+    def last_words(self) -> None:
+        """A second signal: the drive is told to disable before the process goes."""
+        emergency = getattr(getattr(self, "backend", None), "emergency_disable", None)
+        if emergency is not None:
+            emergency()
 
     def close(self) -> None:
         backend = getattr(self, "backend", None)

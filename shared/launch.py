@@ -160,6 +160,7 @@ def load_deployment(path: Path, hardware: dict[str, Any] | None = None) -> Deplo
 LAUNCHER_KEYS = ("rig", "epoch", "out")
 """Service settings the launcher sets itself (from the deployment and its clock)."""
 CONFIG_WAIT = 5.0  # s a service may take to answer its configuration query, token seen
+CAUSE_WAIT = 2.0  # s the launcher waits, after the actuation went safe, for a dying service
 
 
 def service_settings(dep: Deployment, overrides: dict[str, dict[str, Any]]
@@ -450,8 +451,20 @@ class Launcher:
         self._control(control, "start", clock())
         problem = None
         while clock() < duration:
-            problem = self._dead() or self._went_safe()
+            problem = self._dead()
             if problem:
+                break
+            problem = self._went_safe()
+            if problem:
+                # the actuation is often the first to see a fault upstream (its references
+                # stop): a service that dies meanwhile is the cause to name
+                until = time.monotonic() + CAUSE_WAIT
+                while time.monotonic() < until:
+                    dead = self._dead()
+                    if dead:
+                        problem = f"{dead} (then the {problem})"
+                        break
+                    time.sleep(0.05)
                 break
             self._print_status(clock(), duration)
             time.sleep(0.1)

@@ -7,6 +7,7 @@ front-end on ptys over one virtual-rig physics. A few tests wait for the emulate
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 import threading
@@ -43,6 +44,8 @@ ROOT = Path(__file__).resolve().parents[1]
     ({"motor_timeout": 0.0}, "hardware.motor_timeout must be > 0"),
     ({"calibration": "nowhere.toml"}, "hardware.calibration: no such file"),
     ({"backend": True}, "hardware.backend must be a string"),
+    ({"motor_timeout": 1e6}, "hardware.motor_timeout must be <= 2 s"),
+    ({"angle_max": 1e5}, "must be within ±100 rad"),
 ])
 def test_bad_hardware_values_are_one_line_errors(table: dict[str, object], message: str,
                                                  tmp_path: Path) -> None:
@@ -79,6 +82,8 @@ def test_deployment_hardware_table_and_command_line_overrides() -> None:
     assert dep.hardware.motor_port == "/tmp/m"
     with pytest.raises(ConfigError, match=r"hardware\.sensor_port is not set"):
         load_deployment(ROOT / "deploy" / "local.toml", {"motor_port": "/tmp/m"})
+    with pytest.raises(ConfigError, match="are the same device"):
+        hardware_from_dict({"motor_port": "/dev/null", "sensor_port": "/dev/../dev/null"})
     with pytest.raises(ConfigError, match="no such device /dev/nothing-here"):
         check_ports(HardwareConfig(motor_port="/dev/nothing-here", sensor_port="/dev/null"))
 
@@ -111,6 +116,14 @@ def emulated() -> Iterator[EmulatedRig]:
         yield rig
 
 
+def drive_goes_off(rig: EmulatedRig, within: float = 1.0) -> bool:
+    """DI is written first, but it may still be on the line when disable() returns."""
+    deadline = time.monotonic() + within
+    while rig.rig.enabled and time.monotonic() < deadline:
+        time.sleep(0.005)
+    return not rig.rig.enabled
+
+
 def _serial(rig: EmulatedRig) -> SerialBackend:
     backend = SerialBackend(rig.hardware, clock=lambda m: m)
     backend.configure()
@@ -137,18 +150,32 @@ def test_serial_backend_drives_the_emulated_rig(emulated: EmulatedRig) -> None:
         assert abs(positions[-1] - target) < 0.005, positions[-5:]
         drive = backend.drive()
         assert drive is not None and 0.0 < drive["batch_time"] < 0.05
-        backend.write(100.0, time.monotonic())  # beyond the soft limits: refused, not sent
-        deadline = time.monotonic() + 2.0
-        while backend.counters["refused"] == 0 and time.monotonic() < deadline:
-            backend.read(time.monotonic())  # the line frees: the target is tried, and refused
-            time.sleep(0.002)
-        assert backend.counters["refused"] == 1
-        assert abs(emulated.rig.state.target - target) < 0.005
         backend.deactivate()
-        assert not emulated.rig.enabled and backend.lifecycle == "inactive"
+        assert backend.lifecycle == "inactive"
+        assert drive_goes_off(emulated)
+        # while the drive is off, the frames still say where the shaft is (POS, polled)
+        with emulated.lock:
+            emulated.rig.state = dataclasses.replace(emulated.rig.state, theta_M=target + 0.3)
+        deadline = time.monotonic() + 2.0
+        while abs(backend.read(time.monotonic()).motor_position - (target + 0.3)) > 0.005:
+            assert time.monotonic() < deadline, backend.position
+            time.sleep(0.005)
+        backend.activate()
+        # a target beyond the soft limits is never sent: the test stops (the motor would
+        # freeze at its last target while the loop runs on)
+        with pytest.raises(BackendError, match="outside the soft limits"):
+            deadline = time.monotonic() + 2.0
+            while time.monotonic() < deadline:
+                backend.write(100.0, time.monotonic())
+                backend.read(time.monotonic())
+                time.sleep(0.002)
+        assert backend.counters["refused"] == 1 and backend.lifecycle == "error"
+        assert abs(emulated.rig.state.target - target) < 0.01  # never sent
+        with pytest.raises(BackendError, match="cannot activate the drive from the error"):
+            backend.activate()
     finally:
         backend.close()
-    assert not emulated.rig.enabled
+    assert drive_goes_off(emulated)
 
 
 @pytest.mark.parametrize(("fault", "cause"), [
@@ -177,11 +204,7 @@ def test_each_hardware_fault_is_an_error_state_naming_it(emulated: EmulatedRig, 
         assert backend.lifecycle == "error" and backend.error is not None
         assert cause in backend.error
         if fault.startswith("sensor") or fault == "motor-overtemperature":
-            # the drive was told to disable (DI written first; it may still be on the line)
-            deadline = time.monotonic() + 1.0
-            while emulated.rig.enabled and time.monotonic() < deadline:
-                time.sleep(0.005)
-            assert not emulated.rig.enabled
+            assert drive_goes_off(emulated)  # the drive was told to disable
         with pytest.raises(BackendError):
             backend.read(time.monotonic())  # stays in error
     finally:

@@ -186,8 +186,11 @@ def test_a_hardware_fault_ends_safe_named_and_reported(fault: str, cause: str,
     run = r["run"]
     assert isinstance(run, subprocess.CompletedProcess)
     assert run.returncode != 0
+    # the rig service's fault is named, even where the actuation saw its effect first
     assert "service rig exited with code 1" in run.stderr, run.stderr
     assert cause in run.stderr, run.stderr
+    if fault == "motor-unplug":
+        assert "DI could not be sent" in run.stderr, run.stderr
     out = r["out"]
     assert isinstance(out, Path)
     # the actuation went safe and ended disabled

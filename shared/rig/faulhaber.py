@@ -483,6 +483,17 @@ class FaulhaberMCBL:
         self._exchange(["EN"])
         self.enabled = True
 
+    def write_raw_disable(self) -> None:
+        """Write ``DI`` straight to the port, without the lock or any answer (a last word from
+        a signal handler, when the thread holding the lock may be the one interrupted)."""
+        ser = self._serial
+        if ser is None:
+            return
+        self.enabled = False
+        with contextlib.suppress(serial.SerialException, OSError, TypeError):
+            ser.write(f"{self._prefix}DI\r".encode("ascii"))
+            ser.flush()
+
     def disable(self) -> None:
         """Deactivate the drive (``DI``); safe to call in any state.
 

@@ -35,6 +35,8 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import os
+import time
 import tomllib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -48,6 +50,8 @@ from rthm.rig.faulhaber import (
     DEFAULT_INCREMENTS_PER_REV,
     FaulhaberError,
     FaulhaberMCBL,
+    FaulhaberPortError,
+    FaulhaberTimeout,
 )
 from rthm.rig.frontend import DEFAULT_BAUDRATE, FrontEndError, SensorFrontEnd
 from rthm.rig.interface import SensorFrame
@@ -56,6 +60,7 @@ from rthm.rig.virtual import VirtualRig
 log = logging.getLogger("rthm.rig")
 
 BACKENDS = ("virtual", "serial")
+POS_IDLE = 0.1  # s between position reads while the drive is off
 
 
 # -- configuration ------------------------------------------------------------------------------
@@ -134,6 +139,17 @@ def hardware_from_dict(data: Mapping[str, Any], *, base: Path | None = None) -> 
     if hw.backend not in BACKENDS:
         raise ConfigError(f"hardware.backend must be one of {', '.join(BACKENDS)} "
                           f"(got {hw.backend!r})")
+    for key, most in (("motor_timeout", 2.0), ("sensor_timeout", 1.0)):
+        if getattr(hw, key) > most:
+            raise ConfigError(f"hardware.{key} must be <= {most:g} s (got {getattr(hw, key):g}):"
+                              " a silent device must be noticed within a test")
+    if max(abs(hw.angle_min), abs(hw.angle_max)) > 100.0:
+        raise ConfigError("hardware.angle_min and angle_max must be within ±100 rad (got "
+                          f"{hw.angle_min:g}, {hw.angle_max:g})")
+    if hw.motor_port and hw.sensor_port and (
+            os.path.realpath(hw.motor_port) == os.path.realpath(hw.sensor_port)):
+        raise ConfigError(f"hardware.motor_port and sensor_port are the same device "
+                          f"({hw.motor_port})")
     if not hw.angle_min < hw.angle_max:
         raise ConfigError(f"hardware.angle_min must be < hardware.angle_max (got "
                           f"{hw.angle_min:g}, {hw.angle_max:g})")
@@ -296,27 +312,45 @@ class SerialBackend:
         self._in_flight: tuple[float, float] | None = None  # (angle, t) on the line
         self._acknowledged: tuple[float, float] | None = None  # (t of the command, ack time)
         self.counters = {"targets": 0, "sent": 0, "replaced": 0, "refused": 0}
+        self.disabled_on_error = True  # False: the last DI could not be written
+        self._polled = -math.inf  # when POS was last read while the drive was off
 
     def _fail(self, exc: BaseException) -> BackendError:
         """Enter the error state, try a last DI, and give the error to raise."""
         self.lifecycle = "error"
         self.error = str(exc)
+        self.disabled_on_error = False
         if self.motor is not None:
             try:
                 self.motor.disable()
-            except (FaulhaberError, OSError):
-                pass  # the port is gone: nothing more can be said to the drive
+                self.disabled_on_error = True
+            except FaulhaberError as failure:
+                # written, but not acknowledged (a silent controller) or not even written (the
+                # port is gone)
+                self.disabled_on_error = not isinstance(failure, FaulhaberPortError)
         return BackendError(self.error)
+
+    def _connect(self) -> FaulhaberMCBL:
+        """Connect at the power-up rate, switching to the run rate; a controller still powered
+        from an earlier run may be at the run rate already: tried second."""
+        hw = self.hw
+        common = dict(timeout=hw.motor_timeout, node=None if hw.node < 0 else hw.node,
+                      increments_per_rev=hw.increments_per_rev, gear_ratio=hw.gear_ratio,
+                      angle_limits=(hw.angle_min, hw.angle_max))
+        try:
+            return FaulhaberMCBL(hw.motor_port, baudrate=hw.motor_baudrate,
+                                 set_baudrate=hw.motor_run_baudrate or None, **common)
+        except FaulhaberTimeout:
+            if not hw.motor_run_baudrate or hw.motor_run_baudrate == hw.motor_baudrate:
+                raise
+            return FaulhaberMCBL(hw.motor_port, baudrate=hw.motor_run_baudrate, **common)
 
     def configure(self) -> None:
         hw = self.hw
         try:
-            self.motor = FaulhaberMCBL(
-                hw.motor_port, baudrate=hw.motor_baudrate, timeout=hw.motor_timeout,
-                node=None if hw.node < 0 else hw.node, increments_per_rev=hw.increments_per_rev,
-                gear_ratio=hw.gear_ratio, angle_limits=(hw.angle_min, hw.angle_max),
-                set_baudrate=hw.motor_run_baudrate or None)
+            self.motor = self._connect()
             self.position = self.motor.position()
+            self._polled = time.monotonic()
             self.frontend = SensorFrontEnd(hw.sensor_port, baudrate=hw.sensor_baudrate,
                                            timeout=hw.sensor_timeout)
         except (FaulhaberError, FrontEndError) as exc:
@@ -327,15 +361,18 @@ class SerialBackend:
         self.lifecycle = "inactive"
 
     def activate(self) -> None:
-        assert self.motor is not None
+        if self.lifecycle != "inactive" or self.motor is None:
+            raise BackendError(f"cannot activate the drive from the {self.lifecycle} state"
+                               + (f" ({self.error})" if self.error else ""))
         try:
+            self.position = self.motor.position()  # the arm holds where the motor is now
             self.motor.enable()
         except FaulhaberError as exc:
             raise self._fail(exc) from None
         self.lifecycle = "active"
 
     def deactivate(self) -> None:
-        self._target = None
+        self._target = self._in_flight = None
         if self.motor is None or self.lifecycle == "error":
             return
         try:
@@ -361,16 +398,19 @@ class SerialBackend:
                 angle, _ = self._target
                 try:
                     sent = motor.submit(angle, read_position=True)
-                except ValueError as exc:  # non-finite or beyond the soft limits: refused
-                    self._target = None
+                except ValueError as exc:
+                    # non-finite or beyond the soft limits: never sent; the motor would freeze
+                    # at its last target while the loop runs on, so the test stops here
                     self.counters["refused"] += 1
-                    if self.counters["refused"] == 1 or self.counters["refused"] % 1000 == 0:
-                        log.warning("rig: motor target refused (%d so far): %s",
-                                    self.counters["refused"], exc)
-                    return
+                    raise self._fail(exc) from None
                 if sent:
                     self._in_flight, self._target = self._target, None
                     self.counters["sent"] += 1
+            if self.lifecycle == "inactive" and time.monotonic() - self._polled > POS_IDLE:
+                # the drive is off: whoever turns the shaft, the frames carry where it is
+                self._polled = time.monotonic()
+                self.position = motor.position()
+                self.position_t = self.clock(self._polled)
         except FaulhaberError as exc:
             raise self._fail(exc) from None
 
@@ -394,7 +434,21 @@ class SerialBackend:
         self._target = (angle, t)
         self._service()
 
+    def emergency_disable(self) -> None:
+        """A last ``DI`` written straight to the port, unchecked (a second signal)."""
+        if self.motor is not None:
+            self.motor.write_raw_disable()
+
     def close(self) -> None:
+        motor = self.motor
+        if motor is not None and self.hw.motor_run_baudrate and self.lifecycle != "error":
+            try:  # DI, then back to the power-up rate, so that the next connect finds it
+                motor.disable()
+                if motor.baudrate != self.hw.motor_baudrate:
+                    motor.set_baudrate(self.hw.motor_baudrate)
+            except (FaulhaberError, ValueError) as exc:
+                log.warning("rig: could not set the controller back to %d baud: %s",
+                            self.hw.motor_baudrate, exc)
         for device in (self.motor, self.frontend):
             if device is None:
                 continue
