@@ -128,7 +128,7 @@ class RigService(Service):
         self.enabled = False
         self.crashed = True  # the process exits non-zero and the launcher names the cause
         self.state = "safe"
-        told = "DI sent" if getattr(self.backend, "disabled_on_error", True) \
+        told = "DI written" if getattr(self.backend, "disabled_on_error", True) \
             else "DI could not be sent: the drive holds its last target"
         log.error("rig: hardware fault: %s (%s)", cause, told)
         return False
