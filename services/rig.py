@@ -55,7 +55,9 @@ class RigService(Service):
         except BackendError as exc:
             raise ConfigError(f"rig backend {self.hardware.backend}: {exc}") from None
         dt = c.rig.dt
-        period = max(dt, round(self.settings.stream_period / dt) * dt)
+        tick = self.settings.stream_period if self.hardware.backend == "virtual" \
+            else self.hardware.poll_period
+        period = max(dt, round(tick / dt) * dt)
         self.ticks = Deadlines(self.clock, period, start=math.floor(self.clock.now() / period)
                                * period)
         self.cmd_delay = 0.0

@@ -41,7 +41,7 @@ def hardware_table(tmp: Path, **extra: object) -> str:
              f'sensor_port = "{tmp / "sensor"}"', "motor_baudrate = 9600",
              "motor_run_baudrate = 115200"]
     lines += [f"{k} = {json.dumps(v)}" for k, v in extra.items()]
-    return "\n".join(lines) + "\n\n[settings.rig]\nstream_period = 0.001\n"
+    return "\n".join(lines) + "\n"
 
 
 def deployment(tmp: Path, port: int) -> Path:
@@ -93,7 +93,7 @@ def hil_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
 
 def test_only_the_hardware_table_differs_from_the_virtual_deployment(tmp_path: Path) -> None:
     """Acceptance 2: the deployment on emulated hardware is deploy/local.toml plus its
-    [hardware] table (and the rig's stream period setting that goes with it)."""
+    [hardware] table, nothing else."""
     import tomllib
 
     from rthm.launch import load_deployment
@@ -101,7 +101,7 @@ def test_only_the_hardware_table_differs_from_the_virtual_deployment(tmp_path: P
     path = deployment(tmp_path, 7447)
     hw = tomllib.loads(path.read_text())
     base = tomllib.loads((ROOT / "deploy" / "local.toml").read_text())
-    assert {k: v for k, v in hw.items() if k not in ("hardware", "settings")} == base
+    assert {k: v for k, v in hw.items() if k != "hardware"} == base
     dep = load_deployment(path)
     assert dep.hardware.backend == "serial" and dep.hardware.motor_run_baudrate == 115200
     assert load_deployment(ROOT / "deploy" / "local.toml").hardware.backend == "virtual"

@@ -86,6 +86,9 @@ class HardwareConfig:
     increments_per_rev: int = DEFAULT_INCREMENTS_PER_REV
     gear_ratio: float = DEFAULT_GEAR_RATIO
     calibration: str = ""  # TOML file from `rthm identify --write-config` ("" : none)
+    # s between the rig service's ticks (front-end frame, controller answers, sense); the
+    # virtual rig ticks at service.stream_period instead
+    poll_period: float = 0.001
     # soft limits of the motor target [rad, output shaft]: the motor follows the wheel (8.2),
     # which turns x_P/r; the thesis' Case I/II reach 7.6/8.2 rad, so ±2 turns (0.63 m of wire
     # at r = 0.05 m)
@@ -101,7 +104,7 @@ class HardwareConfig:
 VIRTUAL = HardwareConfig(backend="virtual")
 """What a deployment without a ``[hardware]`` table runs on."""
 
-_POSITIVE = {"motor_baudrate", "sensor_baudrate", "motor_timeout", "sensor_timeout",
+_POSITIVE = {"motor_baudrate", "sensor_baudrate", "motor_timeout", "sensor_timeout", "poll_period",
              "increments_per_rev", "gear_ratio", "move_limit", "tolerance", "settle_time"}
 
 
@@ -139,7 +142,7 @@ def hardware_from_dict(data: Mapping[str, Any], *, base: Path | None = None) -> 
     if hw.backend not in BACKENDS:
         raise ConfigError(f"hardware.backend must be one of {', '.join(BACKENDS)} "
                           f"(got {hw.backend!r})")
-    for key, most in (("motor_timeout", 2.0), ("sensor_timeout", 1.0)):
+    for key, most in (("motor_timeout", 2.0), ("sensor_timeout", 1.0), ("poll_period", 0.02)):
         if getattr(hw, key) > most:
             raise ConfigError(f"hardware.{key} must be <= {most:g} s (got {getattr(hw, key):g}):"
                               " a silent device must be noticed within a test")
