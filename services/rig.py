@@ -130,7 +130,7 @@ class RigService(Service):
         self.enabled = False
         self.crashed = True  # the process exits non-zero and the launcher names the cause
         self.state = "safe"
-        told = "DI written" if getattr(self.backend, "disabled_on_error", True) \
+        told = "DI written" if self.backend.disabled_on_error \
             else "DI could not be sent: the drive holds its last target"
         log.error("rig: hardware fault: %s (%s)", cause, told)
         return False
@@ -146,9 +146,9 @@ class RigService(Service):
 
     def last_words(self) -> None:
         """A second signal: the drive is told to disable before the process goes."""
-        emergency = getattr(getattr(self, "backend", None), "emergency_disable", None)
-        if emergency is not None:
-            emergency()
+        backend = getattr(self, "backend", None)  # None: the setup never got this far
+        if backend is not None:
+            backend.emergency_disable()
 
     def close(self) -> None:
         backend = getattr(self, "backend", None)
@@ -161,7 +161,7 @@ class RigService(Service):
                 "backend": backend.name if backend else "",
                 "lifecycle": backend.lifecycle if backend else "unconfigured",
                 "fault": getattr(self, "fault", ""),
-                "backend_counters": dict(getattr(backend, "counters", {}))}
+                "backend_counters": dict(backend.counters) if backend else {}}
 
 
 def _finite(value: float) -> float:

@@ -226,6 +226,8 @@ class RigBackend(Protocol):
     name: str
     lifecycle: str
     error: str | None
+    counters: dict[str, int]
+    disabled_on_error: bool  # False: entering the error state, the last DI could not be written
 
     def configure(self) -> None: ...
     def activate(self) -> None: ...
@@ -233,6 +235,7 @@ class RigBackend(Protocol):
     def write(self, angle: float, t: float) -> None: ...
     def deactivate(self) -> None: ...
     def close(self) -> None: ...
+    def emergency_disable(self) -> None: ...
     def truth(self) -> dict[str, float] | None: ...
     def drive(self) -> dict[str, float] | None: ...
 
@@ -248,12 +251,12 @@ class VirtualBackend:
     name = "virtual"
 
     def __init__(self, config: Config, *, seed: int, tension: float, attached: bool) -> None:
-        self.config = config
         self.rig = VirtualRig(config.rig, seed=seed, tension=tension, attached=attached)
         self.lifecycle = "unconfigured"
         self.error: str | None = None
         self.origin: float | None = None  # rig time at physics time 0
         self.counters = {"refused": 0}
+        self.disabled_on_error = True
 
     def configure(self) -> None:
         self.lifecycle = "inactive"
@@ -279,6 +282,9 @@ class VirtualBackend:
             self.rig.command(angle, max(self.rig.state.t, t - origin))
         except ValueError:  # a non-finite target: refused, the motor keeps its last one
             self.counters["refused"] += 1
+
+    def emergency_disable(self) -> None:
+        self.rig.disable()
 
     def close(self) -> None:
         self.rig.disable()
