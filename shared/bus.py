@@ -151,11 +151,12 @@ def load_service_file(path: Path) -> tuple[ServiceSettings, Config]:
 class RigClock:
     """Rig time: CLOCK_MONOTONIC minus the epoch the launcher chose (one clock per host)."""
 
-    def __init__(self, epoch: float) -> None:
+    def __init__(self, epoch: float, source: Callable[[], float] = time.monotonic) -> None:
         self.epoch = epoch
+        self.source = source  # CLOCK_MONOTONIC; a test's virtual clock
 
     def now(self) -> float:
-        return time.monotonic() - self.epoch
+        return self.source() - self.epoch
 
     def sleep_until(self, t: float) -> None:
         delay = t - self.now()
@@ -218,10 +219,14 @@ class Service:
 
     name = "service"
 
-    def __init__(self, settings: ServiceSettings, config: Config) -> None:
+    def __init__(self, settings: ServiceSettings, config: Config, *,
+                 monotonic: Callable[[], float] = time.monotonic) -> None:
         self.settings = settings
         self.config = config
-        self.clock = RigClock(settings.epoch)
+        # the clock of every decision: CLOCK_MONOTONIC, or a test's virtual time (the
+        # supervisor's tests step a service to the sample with it, no sleeps)
+        self.monotonic = monotonic
+        self.clock = RigClock(settings.epoch, monotonic)
         self.stop = threading.Event()
         self.inboxes: dict[str, messages.Inbox] = {}
         self.publishers: dict[str, Any] = {}
@@ -251,7 +256,7 @@ class Service:
         stream; in a group, a member's message on it runs :meth:`loop_once` at once in the
         publisher's thread (see :class:`LocalBus`), and :meth:`wait` only has to wake for
         other sources and for timeouts."""
-        inbox = messages.Inbox(stream, history=history)
+        inbox = messages.Inbox(stream, history=history, clock=self.monotonic)
         self.inboxes[stream] = inbox
         origin = None
         if self.local is not None:

@@ -77,12 +77,23 @@ def cmd_run(args: argparse.Namespace) -> int:
     from rthm.output import check_out_dir, write_run
 
     name, config = resolve(args.case, args.set)
+    for event in args.event:
+        if event.kind == "link-down" and config.run.mode != "hybrid":
+            raise ConfigError(f"--event link-down: a {config.run.mode} run has no network "
+                              f"link (only hybrid runs have one)")
+        if event.t >= config.run.duration:
+            raise ConfigError(f"--event {event.kind}@{event.t:g}: after the end of the run "
+                              f"(run.duration = {config.run.duration:g} s)")
     out = Path(args.out) if args.out else Path("runs") / name
     check_out_dir(out)
     with progress_bar(f"run {name}") as update:
-        result = mil.run(config, case=name, progress=update)
+        result = mil.run(config, case=name, progress=update, events=args.event)
     report = write_run(result, out, report=not args.no_report)
     print(f"case {name} ({config.run.mode}, {config.run.duration:g} s) -> {out}")
+    ended = result.kpis.get("ended")
+    if ended:
+        print(f"  ended early: {ended['cause']} (safe sequence from {ended['safe_at']:.3f} s, "
+              f"drive disabled at {ended['t']:.3f} s)")
     for line in _summary_lines(result.kpis):
         print(line)
     if report is not None:
@@ -252,6 +263,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     sp = sub.add_parser("run", help="run one case in model-in-the-loop")
     with_case(sp)
+    sp.add_argument("--event", action="append", default=[], type=_event, metavar="KIND@S",
+                    help="rehearse what the supervisor does: stop, estop, link-down or "
+                         "estimates-lost at S seconds (repeatable)")
     sp.add_argument("--out", help="output directory (default runs/CASE)")
     sp.add_argument("--no-report", action="store_true", help="skip figures and the HTML report")
     sp.set_defaults(func=cmd_run)
@@ -330,6 +344,15 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--quick", action="store_true", help="shorter runs (smoke test)")
     sp.set_defaults(func=cmd_bench)
     return p
+
+
+def _event(text: str) -> Any:
+    from rthm.mil import parse_event
+
+    try:
+        return parse_event(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _os_error_line(exc: OSError) -> str:

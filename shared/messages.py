@@ -15,7 +15,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -260,8 +260,10 @@ class Inbox:
     and out-of-order messages are counted; an older ``t`` never replaces a newer one.
     """
 
-    def __init__(self, stream: str, *, log_interval: float = 5.0, history: int = 0) -> None:
+    def __init__(self, stream: str, *, log_interval: float = 5.0, history: int = 0,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.stream = stream
+        self._clock = clock  # arrival times (a test's virtual clock; else CLOCK_MONOTONIC)
         self._history: collections.deque[tuple[dict[str, Any], float]] = collections.deque(
             maxlen=max(history, 1)
         )
@@ -278,7 +280,7 @@ class Inbox:
         self._log_interval = log_interval
         self._last_log = -math.inf
         self._waiting = 0  # threads in wait(): put() notifies only when there are some
-        self.received_at = -math.inf  # time.monotonic() of the last good message
+        self.received_at = -math.inf  # clock() of the last good message
 
     def put(self, payload: bytes, *, notify: bool = True) -> None:
         """Decode, validate and store ``payload`` (a Zenoh callback's); wake the waiters
@@ -313,7 +315,7 @@ class Inbox:
                 return
             self._latest = msg
             self._version += 1
-            self.received_at = time.monotonic()
+            self.received_at = self._clock()
             if self._keep_history:
                 self._history.append((msg, self.received_at))
             if notify and self._waiting:
@@ -330,7 +332,7 @@ class Inbox:
             return self._latest
 
     def drain(self) -> list[tuple[dict[str, Any], float]]:
-        """Every good message since the last drain, with its ``time.monotonic()`` arrival
+        """Every good message since the last drain, with its arrival on ``clock``
         (only with ``history`` > 0; the oldest are dropped beyond that many)."""
         with self._lock:
             out = list(self._history)

@@ -8,8 +8,17 @@ Each control tick ``k`` at ``t_k = k·T`` (T = ``loop.period``):
    the substructure's input;
 4. the reference: a load case (force tracking, decay) or the numerical substructure driven by
    the predicted physical position (hybrid), across a modelled network link;
-5. the force controller (8.2 + 8.3) gives the motor target, sent at ``t_k + computation_delay``;
+5. the supervisor (:mod:`rthm.supervisor`, the actuation service's own) runs the lifecycle, the
+   staleness checks and the safe sequence around the force controller (8.2 + 8.3), whose motor
+   target is sent at ``t_k + computation_delay``;
 6. the rig's physics advances to ``t_{k+1}``.
+
+The run is armed at t = 0 and started at the first tick a force reference is in (at once in the
+load-case modes). Scheduled events (:class:`Event`) rehearse what the distributed test does on a
+stop, an e-stop, a dead network link or an estimation that stops delivering: the supervisor
+takes the same decisions at the same samples, and once it has disabled the drive the run ends
+there, its KPIs computed on what it recorded and ``kpis["ended"]`` naming the cause (as the
+launcher's report of an incomplete run does).
 
 The stages are those of :mod:`rthm.loop`, which the distributed services wrap one each.
 
@@ -20,7 +29,8 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any, cast
 
 import numpy as np
@@ -31,7 +41,6 @@ from rthm.blocks.substructure import msd_coefficients
 from rthm.config import Config
 from rthm.latency import DelayLine
 from rthm.loop import (
-    Actuation,
     Estimation,
     NumericalSubstructure,
     ReferenceBuffer,
@@ -42,6 +51,7 @@ from rthm.loop import (
 from rthm.result import RunResult
 from rthm.rig.interface import MotorBackend
 from rthm.rig.virtual import VirtualRig
+from rthm.supervisor import SAFE_HOLD, STALENESS, Supervisor
 
 UNITS = {
     "t": "s", "force_ref": "N", "force_ff": "N", "force_meas": "N", "force_hat": "N",
@@ -50,6 +60,42 @@ UNITS = {
     "horizon": "s", "horizon_sub": "s", "latency": "s", "age": "s", "F_N": "N", "force": "N",
 }
 
+# what an Event can do: a lifecycle command to the supervisor, or a fault of the loop
+EVENT_KINDS = {
+    "stop": "the operator's stop",
+    "estop": "an e-stop",
+    "link-down": "the network link to the substructure dies (both ways; what is in flight is "
+                 "lost)",
+    "estimates-lost": "the estimation stops delivering to the actuation",
+}
+
+
+@dataclass(frozen=True)
+class Event:
+    """Something that happens to a MIL run at rig time ``t`` [s] (see ``EVENT_KINDS``)."""
+
+    kind: str
+    t: float
+
+    def __post_init__(self) -> None:
+        if self.kind not in EVENT_KINDS:
+            raise ValueError(f"event {self.kind!r} is not known (one of "
+                             f"{', '.join(EVENT_KINDS)})")
+        if not (math.isfinite(self.t) and self.t >= 0):
+            raise ValueError(f"event {self.kind} at t={self.t!r}: the time must be ≥ 0 s")
+
+
+def parse_event(text: str) -> Event:
+    """``KIND@SECONDS`` (e.g. ``link-down@12.5``) → :class:`Event`; ValueError if malformed."""
+    kind, sep, at = text.partition("@")
+    if not sep:
+        raise ValueError(f"event {text!r}: expected KIND@SECONDS, e.g. estop@10")
+    try:
+        t = float(at)
+    except ValueError:
+        raise ValueError(f"event {text!r}: {at!r} is not a time in seconds") from None
+    return Event(kind.strip(), t)
+
 
 def run(
     config: Config,
@@ -57,6 +103,9 @@ def run(
     case: str = "run",
     progress: Callable[[float], None] | None = None,
     motor: MotorBackend | Callable[[VirtualRig], MotorBackend] | None = None,
+    events: Sequence[Event] = (),
+    staleness: float = STALENESS,
+    safe_hold: float = SAFE_HOLD,
 ) -> RunResult:
     """Run one model-in-the-loop test and return its signals, baseline and KPIs.
 
@@ -66,6 +115,10 @@ def run(
     it). The runner enables it where it would enable the rig, commands it at
     ``t_k + computation_delay`` and disables it (``DI``) at the end; its owner closes it, which
     also disables it on any other exit path.
+
+    ``events`` happen at their times (see :class:`Event`); ``staleness`` and ``safe_hold`` are
+    the supervisor's, as ``service.staleness`` and ``service.safe_hold`` are the actuation
+    service's.
     """
     wall0 = time.perf_counter()
     c = config
@@ -84,7 +137,12 @@ def run(
     sensing = Sensing(rig.calibration)
     estimation = Estimation(c, x_ref=x_ref, adaptive=c.predictor.adaptive)
     sub = NumericalSubstructure(c, x_P0=x_ref)
-    actuation = Actuation(c)
+    supervisor = Supervisor(c, staleness=staleness, safe_hold=safe_hold)
+    drive_on = False
+    pending = sorted(events, key=lambda e: e.t)
+    link_up = estimates_flow = True
+    safe_at = math.nan
+    end = n
 
     net_rng = np.random.default_rng(np.random.SeedSequence(c.run.seed).spawn(6)[5])
     up = DelayLine(c.network.delay, c.network.jitter, c.network.loss, net_rng)
@@ -99,26 +157,44 @@ def run(
     sig = {"t": t}
     sig.update({name: np.full(n, np.nan) for name in names})
 
-    if mode != "free_decay":
-        drive.enable()
     force_ref, ref_t, x_N, F_ext = tension0, 0.0, sub.position(), math.nan
     refs = ReferenceBuffer(T, window=c.predictor.latency_window)
     report_every = max(1, n // 200)
     for k in range(n):
         tk = k * T
+        while pending and pending[0].t <= tk + 1e-9:
+            event = pending.pop(0)
+            if event.kind == "link-down":
+                link_up = False
+            elif event.kind == "estimates-lost":
+                estimates_flow = False
+            else:
+                supervisor.control(event.kind, tk)
         m = sensing.measure(rig.read(tk))
         est = estimation.step(m)
+        if estimates_flow:
+            supervisor.estimate(est, tk)
+        if k == 0 and mode != "free_decay":
+            supervisor.control("arm", tk)
+            drive.enable()
+            drive_on = True
         if mode == "hybrid":
             # state → substructure → force reference, across the modelled link
-            up.send(tk, est)
+            if link_up:
+                up.send(tk, est)
             for arrival, e in up.receive_timed(tk):
-                if sub.last_t is not None and e.t <= sub.last_t:
-                    continue  # stale or duplicate: the newest sample wins
+                if not link_up or (sub.last_t is not None and e.t <= sub.last_t):
+                    continue  # lost with the link; stale or duplicate: the newest wins
                 F_N, fext = sub.step(e.t, e.x_pred, e.horizon_sub)
                 down.send(arrival, (e.t, F_N, sub.position(), fext))
             for arrival, (t_echo, F_N, xn, fext) in down.receive_timed(tk):
-                refs.add(t_echo, arrival, F_N, (xn, fext))
-            chosen = refs.at(tk)
+                if link_up:
+                    refs.add(t_echo, arrival, F_N, (xn, fext))
+            if supervisor.state == "armed" and refs.newest is not None:
+                supervisor.control("start", tk)
+            newest = refs.newest
+            supervisor.watch(tk, None if newest is None else (newest[0], newest[1]))
+            chosen = refs.at(tk) if supervisor.state == "running" else None
             if chosen is not None:
                 ref_t, force_ref, (x_N, F_ext) = chosen.t_echo, chosen.force, chosen.extra
             newest = refs.newest
@@ -131,16 +207,30 @@ def run(
             sig["horizon_sub"][k] = est.horizon_sub
             force_ff = force_ref
         elif mode in ("force_tracking", "decay"):
+            if supervisor.state == "armed":
+                supervisor.control("start", tk)
+            supervisor.watch(tk, (tk, tk))  # the load case is computed right here
             force_ref, _ = sub.step(tk, est.x_pred, est.horizon_sub)
-            force_ff = actuation.feedforward_reference(force_ref)
+            force_ff = math.nan  # the supervisor's stage predicts it (12.1.3)
         else:
             force_ref = force_ff = math.nan
 
+        cmd = math.nan
         if mode != "free_decay":
-            cmd = actuation.step(est, force_ref, force_ff)
-            drive.command(cmd, tk + c.loop.computation_delay)
-        else:
-            cmd = math.nan
+            out = supervisor.step(tk, fresh=estimates_flow, force_ref=force_ref,
+                                  force_ff=force_ff if mode == "hybrid" else None)
+            if out is not None:
+                force_ref, force_ff = out.force_ref, out.force_ff
+                if out.state in ("safe", "stopped") and math.isnan(safe_at):
+                    safe_at = tk
+                if out.enabled:
+                    cmd = out.angle
+                    drive.command(cmd, tk + c.loop.computation_delay)
+                elif drive_on:
+                    drive.disable()  # the end of the safe sequence (DESIGN §7)
+                    drive_on = False
+            else:
+                force_ref = force_ff = math.nan
 
         st = rig.state
         sig["force_ref"][k] = force_ref
@@ -156,12 +246,20 @@ def run(
         sig["x_P_hat"][k] = est.x_P_hat
         sig["x_us"][k] = m.x_us
         sig["horizon"][k] = est.horizon
+        if supervisor.state in ("safe", "stopped") and not supervisor.enabled:
+            end = k + 1  # the drive is off: the test ends here, as the distributed one does
+            break
         rig.advance(tk + T)
         if progress is not None and (k % report_every == 0 or k == n - 1):
             progress((k + 1) / n)
 
     if motor is not None:
         drive.disable()  # DESIGN §7: the drive ends disabled
+    if end < n:
+        t = t[:end]
+        sig = {name: v[:end] for name, v in sig.items()}
+        if progress is not None:
+            progress(1.0)
     wall = time.perf_counter() - wall0
     baseline = _baseline(c, t, load_signal(c, t), k_P, tension0)
     result = RunResult(
@@ -169,6 +267,13 @@ def run(
         units={k: UNITS[k] for k in (*sig, *baseline) if k in UNITS}, baseline=baseline,
     )
     result.kpis = compute_kpis(result, k_P=k_P, rig=rig)
+    result.kpis["supervisor"] = {
+        "state": supervisor.state, "reason": supervisor.reason, "safe_at": safe_at,
+        **supervisor.counters,
+    }
+    if end < n:
+        result.kpis["ended"] = {"cause": supervisor.reason, "t": float(t[-1]),
+                                "safe_at": safe_at}
     result.kpis["timing"] = {
         "wall_time": wall, "real_time_factor": c.run.duration / wall if wall > 0 else math.inf,
     }

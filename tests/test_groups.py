@@ -10,6 +10,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -144,10 +145,12 @@ class _Handle:
 
 class FakeSession:
     """What a Service asks of a Zenoh session, with no network: publications are recorded
-    as (time.monotonic(), key, decoded message)."""
+    as (clock(), key, decoded message); ``clock`` is time.monotonic unless a test's virtual
+    clock is given."""
 
-    def __init__(self) -> None:
+    def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
         self.puts: list[tuple[float, str, dict[str, Any]]] = []
+        self.clock = clock
 
     def declare_subscriber(self, key: str, callback: Any, **_: Any) -> _Handle:
         return _Handle()
@@ -161,7 +164,7 @@ class FakeSession:
         class Publisher(_Handle):
             def put(self, payload: bytes) -> None:
                 stream = messages.stream_of(key)
-                session.puts.append((time.monotonic(), key, messages.decode(stream, payload)))
+                session.puts.append((session.clock(), key, messages.decode(stream, payload)))
 
         return Publisher()
 
