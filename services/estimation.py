@@ -1,7 +1,9 @@
 """Estimation: observers and the predictor on every new measurement.
 
-The local path's horizon is the actuator delay (``service.actuator_delay``, default
-``predictor.horizon``); the substructure's input is predicted by that plus the loop latency
+The local path's horizon is the actuator delay: the rig's online measurement (the
+``actuator`` stream) with ``predictor.horizon_source = "measured"``, starting from
+``predictor.horizon``; ``predictor.horizon`` itself with ``"typed"``; ``service.actuator_delay``
+(≥ 0) overrides both. The substructure's input is predicted by that plus the loop latency
 the actuation measures (the ``latency`` stream), smoothed; ``service.fixed_horizon`` (or
 ``predictor.adaptive = false``) turns the adaptation off, leaving ``horizon +
 predictor.fixed_latency``.
@@ -22,6 +24,11 @@ class EstimationService(Service):
         self.publisher("predicted")
         self.states = self.subscribe("state", triggers=True)
         self.latency = self.subscribe("latency")
+        self.actuator = self.subscribe("actuator")
+        self._act_version = 0
+        # the local horizon follows the rig's measured actuator delay unless it is typed in
+        self.follow_delay = c.predictor.horizon_source == "measured" and \
+            self.settings.actuator_delay < 0
         self._version = 0
         self._lat_version = 0
         x_ref = rest_position(c.rig, initial_tension(c), attached=c.run.mode != "free_decay")
@@ -44,6 +51,11 @@ class EstimationService(Service):
         if lat is not None:
             self._lat_version = lat_version
             self.estimation.update_latency(lat["age"])
+        if self.follow_delay:
+            act_version, act = self.actuator.take(self._act_version)
+            if act is not None:
+                self._act_version = act_version
+                self.estimation.set_actuator_delay(act["delay"])
         e = self.estimation.step(Measurement(
             t=msg["t"], theta_e=msg["theta_e"], x_us=msg["x_us"], force_meas=msg["force_meas"],
             theta_M=msg["theta_M"],

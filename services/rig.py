@@ -9,7 +9,11 @@ on serial ports (real hardware, or ``rthm emulate rig``'s ptys). The service tic
 
 With the virtual rig it also publishes ``truth`` (true mass position and wire tension, for
 KPIs; hardware has no such stream); with hardware, ``drive`` (each acknowledged target's
-sample → controller delay and line time, and the position read back).
+sample → controller delay and line time, and the position read back). On either it measures
+the actuator's equivalent delay from the targets it applied (against the sample time each was
+computed from) and the motor angle read back (against the time it was taken), and publishes
+it on ``actuator`` at 10 Hz; the estimation's horizon follows it
+(``predictor.horizon_source = "measured"``).
 
 A backend that fails (a port that disappears, an error or no answer from the controller, a
 front-end that goes silent) puts the service in its error state: the drive is told to disable,
@@ -23,6 +27,7 @@ import logging
 import math
 import time
 
+from rthm.blocks.actuator_delay import ActuatorDelayEstimator
 from rthm.bus import Deadlines, Service, main_for
 from rthm.config import ConfigError
 from rthm.loop import initial_tension
@@ -50,6 +55,10 @@ class RigService(Service):
             self.publisher("truth")
         else:
             self.publisher("drive")
+        self.publisher("actuator")
+        self.delay_meter = ActuatorDelayEstimator(initial=min(c.predictor.horizon, 0.2))
+        self._delay_published = -math.inf
+        self._position_t = -math.inf
         try:
             self.backend.configure()
         except BackendError as exc:
@@ -80,6 +89,7 @@ class RigService(Service):
         self.publish("sense", t, counter=frame.counter, encoder_count=frame.encoder_count,
                      us_echo=frame.us_echo, bridge_voltage=frame.bridge_voltage,
                      motor_position=frame.motor_position)
+        self._measure_delay(t, frame.motor_position)
         truth = self.backend.truth()
         if truth is not None:
             self.publish("truth", t, cmd_delay=self.cmd_delay, **truth)
@@ -94,6 +104,26 @@ class RigService(Service):
                          position_age=_finite(t - drive["position_t"]))
         self.counters["overruns"] = self.ticks.overruns
         return True
+
+    ACTUATOR_PERIOD = 0.1  # s between ``actuator`` publications
+
+    def _measure_delay(self, t: float, position: float) -> None:
+        """Feed the read-back to the actuator-delay estimate; publish it at 10 Hz."""
+        meter = self.delay_meter
+        if self.enabled:
+            drive = self.backend.drive()
+            if drive is None:  # the virtual rig: the frame's motor angle is the one at t
+                meter.position(t, position)
+            elif drive["position_t"] > self._position_t:
+                self._position_t = drive["position_t"]
+                meter.position(drive["position_t"], drive["position"])
+        est = meter.update(t)
+        if t - self._delay_published >= self.ACTUATOR_PERIOD:
+            self._delay_published = t
+            self.publish("actuator", t, delay=est.delay,
+                         raw=est.raw if 0.0 <= est.raw <= 1.0 else 0.0,
+                         correlation=est.correlation if -1.0 <= est.correlation <= 1.0
+                         else 0.0, windows=est.valid, rejected=est.rejected)
 
     def _apply_command(self) -> None:
         backend = self.backend
@@ -113,8 +143,10 @@ class RigService(Service):
             elif not cmd["enabled"] and self.enabled:
                 backend.deactivate()
                 self.enabled = False
+                self.delay_meter.reset()  # the angle no longer follows the targets
             if cmd["enabled"]:
                 backend.write(cmd["angle"], arrived)
+                self.delay_meter.command(cmd["t"], cmd["angle"])
                 self._sample_of[arrived] = cmd["t"]
                 if len(self._sample_of) > 64:
                     del self._sample_of[next(iter(self._sample_of))]

@@ -64,6 +64,10 @@ def _summary_lines(kpis: dict[str, Any]) -> list[str]:
             lines.append(f"  {'decay':<34} over-damped ({decay.get('n_peaks')} peaks)")
         add("decay damping ratio (A.2)", decay.get("zeta"))
         add("decay natural frequency", decay.get("f0"), unit="Hz")
+    delay = kpis.get("actuator_delay") or {}
+    if delay.get("windows"):
+        add(f"actuator delay (measured, horizon {delay.get('source')})",
+            1e3 * delay["delay"], fmt="{:.1f}", unit="ms")
     add("wire tension min", kpis.get("wire_tension_min"), unit="N")
     add("wire tension max", kpis.get("wire_tension_max"), unit="N")
     timing = kpis.get("timing") or {}

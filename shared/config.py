@@ -161,6 +161,10 @@ class PredictorConfig:
                       hi=1000)
     horizon: float = _p(0.046, "s", "extrapolation time h (0 = no prediction; 12.3.1)", lo=0.0,
                         hi=1.0)
+    horizon_source: str = _p("measured", "-", "measured: the local horizon is the actuator's "
+                             "equivalent delay measured online from commanded vs read-back "
+                             "motor angle (starting from `horizon`); typed: `horizon` as given",
+                             choices=("measured", "typed"))
     predict_reference: bool = _p(True, "-", "also extrapolate a load-case force reference "
                                  "(command prediction, 12.1.3)")
     adaptive: bool = _p(True, "-", "predict the substructure's input by horizon + the measured "

@@ -609,6 +609,8 @@ def collect(out: Path, config: Config, case: str) -> Any:
     sig["x_P_hat"] = on_grid("predicted", "x_P_hat")
     sig["x_us"] = on_grid("state", "x_us")
     sig["horizon"] = on_grid("predicted", "horizon")
+    if "actuator" in streams:
+        sig["actuator_delay"] = on_grid("actuator", "delay", interp=True)
     if config.run.mode == "hybrid":
         sig["horizon_sub"] = on_grid("predicted", "horizon_sub")
         sig["latency"] = on_grid("latency", "latency")
@@ -639,6 +641,14 @@ def collect(out: Path, config: Config, case: str) -> Any:
             "median": float(np.nanmedian(lat)), "p90": float(np.nanpercentile(lat, 90)),
             "max": float(np.nanmax(lat)),
             "age_median": float(np.nanmedian(sig["age"])),
+        }
+    actuator = streams.get("actuator")
+    if actuator is not None and actuator["t"].size:
+        last = int(np.argmax(actuator["t"]))
+        result.kpis["actuator_delay"] = {
+            "source": config.predictor.horizon_source,
+            **{k: float(actuator[k][last]) for k in ("delay", "raw", "correlation")},
+            **{k: int(actuator[k][last]) for k in ("windows", "rejected")},
         }
     result.kpis["physical_state"] = "true (virtual rig)" if has_truth \
         else "estimated (x_P_hat, force ring)"

@@ -172,6 +172,12 @@ class Estimation:
         self.irregular += 1
         return predict_general(self.times, self.history, self.times[-1] + horizon, self.degree)
 
+    def set_actuator_delay(self, delay: float) -> None:
+        """The local horizon from now on: the actuator's measured equivalent delay [s],
+        rounded to 0.1 ms (the predictor's weights are cached per horizon)."""
+        if math.isfinite(delay) and 0.0 <= delay <= 1.0:
+            self.horizon = round(delay, 4)
+
     def update_latency(self, latency: float) -> float:
         self.latency_state, smoothed = self.latency_filter.step(self.latency_state, latency)
         return smoothed

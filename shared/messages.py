@@ -86,6 +86,17 @@ STREAMS: dict[str, Stream] = {
             _f("position", "rad", "motor output-shaft angle read back (POS)", -1e6, 1e6),
             _f("position_age", "s", "age of that read-back when published", -10.0, 10.0),
         ), reliable=False),
+        Stream("actuator", "rig", "the actuator's equivalent delay (sample → motor angle: "
+               "hold, line, dead time and lag near the motion's frequency), measured online "
+               "from commanded vs read-back motor angle (rthm.blocks.actuator_delay), 10 Hz", (
+            _f("delay", "s", "the published estimate (smoothed, rate-limited); the typed-in "
+               "`predictor.horizon` until the first window is accepted", 0.0, 1.0),
+            _f("raw", "s", "the latest accepted window's estimate (0: none yet)", 0.0, 1.0),
+            _f("correlation", "-", "its normalised cross-correlation (0: none yet)", -1.0, 1.0),
+            Field("windows", int, "-", "windows accepted so far", 0, 2**62),
+            Field("rejected", int, "-", "windows with too little motion or a poor fit", 0,
+                  2**62),
+        ), reliable=False),
         Stream("state", "sensing", "calibrated measurements at the loop period", (
             _f("theta_e", "rad", "encoder wheel angle", -1e6, 1e6),
             _f("x_us", "m", "ultrasound position of the mass", -10.0, 10.0),

@@ -36,6 +36,7 @@ from typing import Any, cast
 import numpy as np
 
 from rthm.blocks import kpis
+from rthm.blocks.actuator_delay import ActuatorDelayEstimator
 from rthm.blocks.baseline import CoupledBaseline, ideal_force_response
 from rthm.blocks.substructure import msd_coefficients
 from rthm.config import Config
@@ -58,6 +59,7 @@ UNITS = {
     "force_true": "N", "theta_w": "rad", "theta_w_pred": "rad", "theta_M_cmd": "rad",
     "theta_M": "rad", "x_P": "m", "x_P_hat": "m", "x_us": "m", "x_N": "m", "F_ext": "N",
     "horizon": "s", "horizon_sub": "s", "latency": "s", "age": "s", "F_N": "N", "force": "N",
+    "actuator_delay": "s",
 }
 
 # what an Event can do: a lifecycle command to the supervisor, or a fault of the loop
@@ -138,6 +140,10 @@ def run(
     estimation = Estimation(c, x_ref=x_ref, adaptive=c.predictor.adaptive)
     sub = NumericalSubstructure(c, x_P0=x_ref)
     supervisor = Supervisor(c, staleness=staleness, safe_hold=safe_hold)
+    # the actuator's equivalent delay, measured from commanded vs read-back motor angle (as
+    # the rig service measures it); the local horizon follows it unless it is typed in
+    delay_meter = ActuatorDelayEstimator(initial=min(c.predictor.horizon, 0.2))
+    measured = c.predictor.horizon_source == "measured"
     drive_on = False
     pending = sorted(events, key=lambda e: e.t)
     link_up = estimates_flow = True
@@ -151,6 +157,7 @@ def run(
     names = [
         "force_ref", "force_ff", "force_meas", "force_hat", "force_true", "theta_w",
         "theta_w_pred", "theta_M_cmd", "theta_M", "x_P", "x_P_hat", "x_us", "horizon",
+        "actuator_delay",
     ]
     if mode == "hybrid":
         names += ["x_N", "F_ext", "latency", "age", "horizon_sub"]
@@ -171,6 +178,11 @@ def run(
             else:
                 supervisor.control(event.kind, tk)
         m = sensing.measure(rig.read(tk))
+        if drive_on:
+            delay_meter.position(tk, m.theta_M)
+        delay = delay_meter.update(tk).delay
+        if measured:
+            estimation.set_actuator_delay(delay)
         est = estimation.step(m)
         if estimates_flow:
             supervisor.estimate(est, tk)
@@ -226,6 +238,7 @@ def run(
                 if out.enabled:
                     cmd = out.angle
                     drive.command(cmd, tk + c.loop.computation_delay)
+                    delay_meter.command(tk, cmd)
                 elif drive_on:
                     drive.disable()  # the end of the safe sequence (DESIGN §7)
                     drive_on = False
@@ -246,6 +259,7 @@ def run(
         sig["x_P_hat"][k] = est.x_P_hat
         sig["x_us"][k] = m.x_us
         sig["horizon"][k] = est.horizon
+        sig["actuator_delay"][k] = delay
         if supervisor.state in ("safe", "stopped") and not supervisor.enabled:
             end = k + 1  # the drive is off: the test ends here, as the distributed one does
             break
@@ -267,6 +281,11 @@ def run(
         units={k: UNITS[k] for k in (*sig, *baseline) if k in UNITS}, baseline=baseline,
     )
     result.kpis = compute_kpis(result, k_P=k_P, rig=rig)
+    dm = delay_meter.state
+    result.kpis["actuator_delay"] = {
+        "source": c.predictor.horizon_source, "delay": dm.delay, "raw": dm.raw,
+        "correlation": dm.correlation, "windows": dm.valid, "rejected": dm.rejected,
+    }
     result.kpis["supervisor"] = {
         "state": supervisor.state, "reason": supervisor.reason, "safe_at": safe_at,
         **supervisor.counters,

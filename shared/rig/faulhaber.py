@@ -255,6 +255,7 @@ class _Awaited:
     written: float  # monotonic time of the batch's write [s]
     deadline: float  # monotonic time after which it is overdue [s]
     owed: bool = False  # its batch failed: discard the answer when it comes
+    sampled: float = math.nan  # a query: when the controller had it in [s, monotonic]
     target: int | None = None  # set on the M that starts this target [increments]
 
 
@@ -319,6 +320,10 @@ class FaulhaberMCBL:
         self.round_trip = math.nan  # duration of the last exchange [s]
         self.read_back: tuple[float, float] | None = None
         """(angle [rad], monotonic time its ``POS`` answer was read [s]) of the last submit."""
+        self.read_back_sampled = math.nan
+        """Monotonic time [s] the controller took that position: when ``POS`` was in, the
+        batch's write plus the line time of ``LA``, ``M`` and ``POS`` (the answer's own line
+        time and the poll come after it; the actuator-delay estimate needs the instant)."""
         self.batch_time = math.nan
         """Seconds from a submitted batch's write to its last answer (the last complete one)."""
         self.acknowledged_at = math.nan
@@ -575,7 +580,10 @@ class FaulhaberMCBL:
                 _Awaited(m, query=False, written=start, deadline=deadline, target=n),
             ])
             if read_position:
-                self._pending.append(_Awaited(pos, query=True, written=start, deadline=deadline))
+                characters = sum(len(c.encode()) + 1 for c in names)  # each with its CR
+                self._pending.append(_Awaited(
+                    pos, query=True, written=start, deadline=deadline,
+                    sampled=transmission_end(start, start, characters, self.baudrate)))
             return True
         finally:
             self._lock.release()
@@ -879,6 +887,7 @@ class FaulhaberMCBL:
             raise
         if due.query:
             self.read_back = (self.scale.to_angle(int(answer)), now)
+            self.read_back_sampled = due.sampled if math.isfinite(due.sampled) else now
         if due.target is not None:
             self.acknowledged_at = now
             self._target = due.target

@@ -397,8 +397,9 @@ class SerialBackend:
         try:
             motor.poll()
             if motor.read_back is not None:
-                angle, at = motor.read_back
-                self.position, self.position_t = angle, self.clock(at)
+                angle, _ = motor.read_back
+                # stamped when the controller took it, not when its answer came in
+                self.position, self.position_t = angle, self.clock(motor.read_back_sampled)
             if not motor.busy and self._in_flight is not None:
                 if math.isfinite(motor.acknowledged_at):
                     self._acknowledged = (self._in_flight[1], self.clock(motor.acknowledged_at))

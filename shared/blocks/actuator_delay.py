@@ -1,0 +1,204 @@
+"""The actuator's equivalent delay, measured online from commanded against read-back motor angle.
+
+The motor's response to its target is, near the physical mode, a delay: the sample-and-hold
+of the loop (T/2), the computation and the serial line (the command reaching the controller),
+the controller's dead time θ and its lag τ, together
+
+    D_eq(ω) ≈ T/2 + t_cmd + θ + atan(ωτ)/ω   (phase delay at ω; ≈ T/2 + t_cmd + θ + τ for ωτ ≪ 1)
+
+which is what the predictor's horizon h has to make up for (9.6, 12.1.2). The estimator keeps
+the commanded targets against the sample time they were computed from and the motor angle read
+back against the time it was sampled at, and every ``every`` seconds finds the shift D that
+best aligns the two over the last ``window`` seconds: the maximum of the normalised
+cross-correlation of the detrended read-back θ_M(t_j) with the command θ_cmd(t_j − D), on a
+grid of ``resolution`` refined by a parabola through the peak. For a narrow-band motion (the
+decay at the physical mode, a sine load) that is the phase delay at its frequency. A window
+with too little motion (``min_motion``) or a poor fit (``min_correlation``) gives no estimate;
+the published one is ``initial`` (the typed-in horizon) until the first window is accepted,
+which replaces it at once; from then on the median of the latest ``median`` window
+estimates, rate-limited to ``max_rate`` (DESIGN §4: robust smoothing, bounded rate of
+change).
+
+Pure: no clock; every call carries its times.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class ActuatorDelayParams:
+    """Constants of :class:`ActuatorDelayEstimator` (times in s, angles in rad)."""
+
+    window: float = 4.0  # history one estimate uses (two periods of a 0.5 Hz mode)
+    every: float = 0.5  # time between estimates
+    max_delay: float = 0.2  # largest delay searched
+    resolution: float = 0.0005  # fine grid of the search, refined by a parabola
+    coarse: float = 0.002  # coarse grid the fine search starts from
+    sample_period: float = 0.01  # read-back kept at most this often (bounds the work)
+    min_motion: float = 0.002  # RMS of the detrended command below which nothing is learnt
+    min_correlation: float = 0.95
+    median: int = 5  # window estimates in the running median
+    max_rate: float = 0.01  # largest change of the published estimate per second [s/s]
+
+    def __post_init__(self) -> None:
+        for name in ("window", "every", "max_delay", "resolution", "coarse", "max_rate"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"actuator delay: {name} must be > 0 (got {value!r})")
+        if not self.max_delay < self.window / 2:
+            raise ValueError("actuator delay: max_delay must be under half the window")
+        if not 0 < self.min_correlation <= 1:
+            raise ValueError("actuator delay: min_correlation must be in (0, 1]")
+        if self.median < 1:
+            raise ValueError("actuator delay: median must be ≥ 1")
+
+
+@dataclass
+class DelayEstimate:
+    """What one call of :meth:`ActuatorDelayEstimator.update` knows."""
+
+    delay: float  # the published (smoothed) equivalent delay [s]
+    raw: float  # the latest window's estimate [s] (NaN: none yet / rejected)
+    correlation: float  # its normalised cross-correlation (-)
+    valid: int  # window estimates accepted so far
+    rejected: int  # windows with too little motion or a poor fit
+
+
+@dataclass
+class ActuatorDelayEstimator:
+    """Online equivalent-delay estimate of the motor (see the module).
+
+    ``initial`` is published until the first window is accepted (the typed-in horizon).
+    """
+
+    initial: float
+    params: ActuatorDelayParams = field(default_factory=ActuatorDelayParams)
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.initial) and 0 <= self.initial <= self.params.max_delay):
+            raise ValueError(f"actuator delay: initial must be in [0, {self.params.max_delay}]"
+                             f" s (got {self.initial!r})")
+        p = self.params
+        self._cmd_t: deque[float] = deque()
+        self._cmd: deque[float] = deque()
+        self._pos_t: deque[float] = deque()
+        self._pos: deque[float] = deque()
+        self._raw: deque[float] = deque(maxlen=p.median)
+        self._next = -math.inf
+        self._last_t = math.nan
+        self._started = False  # a measurement has replaced ``initial``
+        self.state = DelayEstimate(delay=self.initial, raw=math.nan, correlation=math.nan,
+                                   valid=0, rejected=0)
+
+    def command(self, t: float, angle: float) -> None:
+        """A target the drive was sent, computed from the sample at ``t``."""
+        if math.isfinite(t) and math.isfinite(angle) and (not self._cmd_t or t > self._cmd_t[-1]):
+            self._cmd_t.append(t)
+            self._cmd.append(angle)
+
+    def position(self, t: float, angle: float) -> None:
+        """The motor angle read back, as it was at ``t``."""
+        if math.isfinite(t) and math.isfinite(angle) and (
+                not self._pos_t or t >= self._pos_t[-1] + self.params.sample_period):
+            self._pos_t.append(t)
+            self._pos.append(angle)
+
+    def reset(self) -> None:
+        """Forget the history (the drive was disabled: its angle no longer follows)."""
+        for q in (self._cmd_t, self._cmd, self._pos_t, self._pos):
+            q.clear()
+
+    def update(self, now: float) -> DelayEstimate:
+        """The estimate at ``now``: a new window estimate every ``every`` seconds."""
+        p = self.params
+        horizon = now - p.window - p.max_delay
+        while self._cmd_t and self._cmd_t[0] < horizon:
+            self._cmd_t.popleft()
+            self._cmd.popleft()
+        while self._pos_t and self._pos_t[0] < now - p.window:
+            self._pos_t.popleft()
+            self._pos.popleft()
+        s = self.state
+        if now >= self._next:
+            self._next = now + p.every
+            raw, corr = self._window()
+            if math.isnan(raw):
+                s.rejected += 1
+            else:
+                s.valid += 1
+                self._raw.append(raw)
+            s.raw, s.correlation = raw, corr
+        if self._raw and math.isfinite(self._last_t):
+            target = float(np.median(np.asarray(self._raw)))
+            if s.valid == 1 and len(self._raw) == 1 and not self._started:
+                s.delay = target  # the first measurement replaces the typed-in guess at once
+            else:
+                step = p.max_rate * max(0.0, now - self._last_t)
+                s.delay += min(max(target - s.delay, -step), step)
+            self._started = True
+        self._last_t = now
+        return s
+
+    def _window(self) -> tuple[float, float]:
+        """(delay, correlation) of the current window, or (NaN, corr) if it tells nothing."""
+        p = self.params
+        if len(self._pos_t) < 20 or len(self._cmd_t) < 20:
+            return math.nan, math.nan
+        tc, xc = np.asarray(self._cmd_t), np.asarray(self._cmd)
+        tp, xp = np.asarray(self._pos_t), np.asarray(self._pos)
+        # read-back samples whose commands cover every shift searched
+        keep = (tp - p.max_delay >= tc[0]) & (tp <= tc[-1])
+        tp, xp = tp[keep], xp[keep]
+        if tp.size < 20 or tp[-1] - tp[0] < p.window / 2:
+            return math.nan, math.nan
+        y = _detrend(tp, xp)
+        if float(np.sqrt(np.mean(y * y))) < p.min_motion:
+            return math.nan, math.nan
+        yy = math.sqrt(float(y @ y))
+
+        def correlation(shifts: np.ndarray) -> np.ndarray:
+            # θ_cmd(t_j − D) for every D (rows) and read-back time t_j (columns)
+            X = np.interp((tp[None, :] - shifts[:, None]).ravel(), tc, xc)
+            X = _detrend_rows(tp, X.reshape(shifts.size, -1))
+            norm = np.sqrt(np.sum(X * X, axis=1)) * yy
+            return np.asarray((X @ y) / np.where(norm > 0, norm, np.inf))
+
+        coarse = np.arange(0.0, p.max_delay + 0.5 * p.coarse, p.coarse)
+        c = correlation(coarse)
+        j = int(np.argmax(c))
+        if j == 0 or j == coarse.size - 1:
+            return math.nan, float(c[j])  # the peak at the edge of the search
+        fine = np.arange(coarse[j - 1], coarse[j + 1] + 0.5 * p.resolution, p.resolution)
+        corr = correlation(fine)
+        i = int(np.argmax(corr))
+        best = float(corr[i])
+        if best < p.min_correlation:
+            return math.nan, best  # a poor fit: the motor does not follow its command
+        if i == 0 or i == fine.size - 1:
+            return float(fine[i]), best
+        # the parabola through the peak and its neighbours
+        c0, c1, c2 = corr[i - 1], corr[i], corr[i + 1]
+        denom = c0 - 2 * c1 + c2
+        offset = 0.5 * (c0 - c2) / denom if denom < 0 else 0.0
+        return float(fine[i] + offset * p.resolution), best
+
+
+def _detrend(t: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``x`` minus its least-squares line in ``t``."""
+    A = np.column_stack([np.ones_like(t), t - t.mean()])
+    coef, *_ = np.linalg.lstsq(A, x, rcond=None)
+    return x - A @ coef
+
+
+def _detrend_rows(t: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """Each row of ``X`` (sampled at ``t``) minus its least-squares line."""
+    tc = t - t.mean()
+    mean = X.mean(axis=1, keepdims=True)
+    slope = (X @ tc)[:, None] / float(tc @ tc)
+    return X - mean - slope * tc[None, :]
