@@ -42,7 +42,8 @@ class ActuatorDelayParams:
     coarse: float = 0.002  # coarse grid the fine search starts from
     sample_period: float = 0.01  # read-back kept at most this often (bounds the work)
     min_motion: float = 0.002  # RMS of the detrended command below which nothing is learnt
-    min_correlation: float = 0.95
+    min_correlation: float = 0.999  # a linear position servo fits to 0.99999; a speed-limited
+    # or slack one (a limit cycle) does not, and its "delay" would pull the horizon along
     median: int = 5  # window estimates in the running median
     max_rate: float = 0.01  # largest change of the published estimate per second [s/s]
 

@@ -140,12 +140,13 @@ class EmulatedRig:
     attached : wire attached to the mass (False: free decay)
     line_time : spend the motion controller's line time at ``hardware.motor_baudrate``
     faults : scheduled faults
+    truth_every : frames between the rows of :attr:`truth` (10: 100 Hz at 1 kHz)
     """
 
     def __init__(self, config: Config, hardware: HardwareConfig, *, seed: int = 0,
                  rate: float = DEFAULT_RATE, tension: float = 2.0, attached: bool = True,
                  line_time: bool = False, faults: tuple[Fault, ...] = (),
-                 burst: float = 1.0) -> None:
+                 burst: float = 1.0, truth_every: int = TRUTH_EVERY) -> None:
         self.config = config
         self.rig = VirtualRig(config.rig, seed=seed, tension=tension, attached=attached)
         self.lock = threading.Lock()
@@ -154,16 +155,18 @@ class EmulatedRig:
             rig, lambda: rig.state.t, increments_per_rev=hardware.increments_per_rev,
             gear_ratio=hardware.gear_ratio,
             baudrate=hardware.motor_baudrate if line_time else None, lock=lock)
-        self.truth: list[tuple[float, float, float, float, float]] = []
+        # (physics t, x_P, tension, θ_M, θ_M target, CLOCK_MONOTONIC when it was computed)
+        self.truth: list[tuple[float, float, float, float, float, float]] = []
         self._frames = 0
 
         def sample(t: float) -> SensorFrame:
             with lock:
                 rig.advance(t)
                 frame = rig.read(rig.state.t)
-                if self._frames % TRUTH_EVERY == 0:
+                if self._frames % truth_every == 0:
                     s = rig.state
-                    self.truth.append((s.t, s.x, s.tension, s.theta_M, s.target))
+                    self.truth.append((s.t, s.x, s.tension, s.theta_M, s.target,
+                                       time.monotonic()))
                 self._frames += 1
             return frame
 
@@ -238,12 +241,13 @@ class EmulatedRig:
 
     def write_truth(self, path: Path) -> None:
         """The true state at 100 Hz as CSV: t [s] (physics time), x_P [m], tension [N],
-        theta_M [rad], theta_M_target [rad]."""
+        theta_M [rad], theta_M_target [rad], monotonic [s] (the host's CLOCK_MONOTONIC when
+        the row was computed: the rig clock is that minus the deployment's epoch)."""
         with self.lock:
             rows = list(self.truth)
         with path.open("w", newline="") as fh:
             w = csv.writer(fh)
-            w.writerow(["t", "x_P", "tension", "theta_M", "theta_M_target"])
+            w.writerow(["t", "x_P", "tension", "theta_M", "theta_M_target", "monotonic"])
             w.writerows(rows)
 
 

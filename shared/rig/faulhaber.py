@@ -256,6 +256,7 @@ class _Awaited:
     deadline: float  # monotonic time after which it is overdue [s]
     owed: bool = False  # its batch failed: discard the answer when it comes
     sampled: float = math.nan  # a query: when the controller had it in [s, monotonic]
+    lone: bool = False  # a POS of its own (submit_position): no command batch to time
     target: int | None = None  # set on the M that starts this target [increments]
 
 
@@ -575,15 +576,42 @@ class FaulhaberMCBL:
             start = time.monotonic()
             self._write(ser, names)
             deadline = start + self.timeout
-            self._pending.extend([
-                _Awaited(la, query=False, written=start, deadline=deadline),
-                _Awaited(m, query=False, written=start, deadline=deadline, target=n),
-            ])
-            if read_position:
-                characters = sum(len(c.encode()) + 1 for c in names)  # each with its CR
-                self._pending.append(_Awaited(
-                    pos, query=True, written=start, deadline=deadline,
-                    sampled=transmission_end(start, start, characters, self.baudrate)))
+            characters = 0
+            for name in names:  # the answers come in the order of the commands
+                characters += len(name.encode()) + 1  # with its CR: in at the controller
+                if name == pos:
+                    self._pending.append(_Awaited(
+                        pos, query=True, written=start, deadline=deadline,
+                        sampled=transmission_end(start, start, characters, self.baudrate)))
+                else:
+                    self._pending.append(_Awaited(name, query=False, written=start,
+                                                  deadline=deadline,
+                                                  target=n if name == m else None))
+            return True
+        finally:
+            self._lock.release()
+
+    def submit_position(self) -> bool:
+        """Write ``POS`` alone without waiting; True if written (False as ``submit()``: busy,
+        another thread, not enabled). The answer sets ``read_back`` and ``read_back_sampled``
+        (not ``batch_time``, which times command batches). Between the targets it puts the
+        read-back at other instants than right after each ``M``: a read-back always at one
+        phase of the command's hold sees the motor at one point of its step response, which
+        shifts the delay measured from it by up to a fraction of the loop period."""
+        if not self._lock.acquire(blocking=False):
+            return False
+        try:
+            self._adopt_owed(time.monotonic())
+            if self._pending or not self.enabled:
+                return False
+            pos = self._prefix + "POS"
+            ser = self._require_open(pos)
+            self._discard_pending(pos, check=True)
+            start = time.monotonic()
+            self._write(ser, [pos])
+            self._pending.append(_Awaited(
+                pos, query=True, written=start, deadline=start + self.timeout, lone=True,
+                sampled=transmission_end(start, start, len(pos.encode()) + 1, self.baudrate)))
             return True
         finally:
             self._lock.release()
@@ -891,7 +919,7 @@ class FaulhaberMCBL:
         if due.target is not None:
             self.acknowledged_at = now
             self._target = due.target
-        if not self._pending:
+        if not self._pending and not due.lone:
             self.batch_time = self.round_trip = now - due.written
 
     def _fail_batch(self, now: float) -> None:

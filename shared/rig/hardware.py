@@ -52,6 +52,7 @@ from rthm.rig.faulhaber import (
     FaulhaberMCBL,
     FaulhaberPortError,
     FaulhaberTimeout,
+    line_time,
 )
 from rthm.rig.frontend import DEFAULT_BAUDRATE, FrontEndError, SensorFrontEnd
 from rthm.rig.interface import SensorFrame
@@ -61,6 +62,13 @@ log = logging.getLogger("rthm.rig")
 
 BACKENDS = ("virtual", "serial")
 POS_IDLE = 0.1  # s between position reads while the drive is off
+# While the drive runs, a POS of its own goes out this long after the line's last write when
+# no target waits, provided its exchange fits in POS_SLOT (from 57600 baud): read-backs then
+# fall at every phase of the loop period, not only right after each M (the actuator-delay
+# estimate from read-backs at one phase is off by up to a fraction of the period). 7 ms shares
+# no divisor with a 20 ms loop; a target arriving meanwhile waits at most the exchange.
+POS_EVERY = 0.007
+POS_SLOT = 0.0025
 
 
 # -- configuration ------------------------------------------------------------------------------
@@ -320,9 +328,10 @@ class SerialBackend:
         self._target: tuple[float, float] | None = None  # (angle, t) waiting for the line
         self._in_flight: tuple[float, float] | None = None  # (angle, t) on the line
         self._acknowledged: tuple[float, float] | None = None  # (t of the command, ack time)
-        self.counters = {"targets": 0, "sent": 0, "replaced": 0, "refused": 0}
+        self.counters = {"targets": 0, "sent": 0, "replaced": 0, "refused": 0, "positions": 0}
         self.disabled_on_error = True  # False: the last DI could not be written
         self._polled = -math.inf  # when POS was last read while the drive was off
+        self._written = -math.inf  # when the last batch or lone POS went on the line
 
     def _fail(self, exc: BaseException) -> BackendError:
         """Enter the error state, try a last DI, and give the error to raise."""
@@ -416,6 +425,13 @@ class SerialBackend:
                 if sent:
                     self._in_flight, self._target = self._target, None
                     self.counters["sent"] += 1
+                    self._written = time.monotonic()
+            elif self._target is None and self.lifecycle == "active" and not motor.busy \
+                    and time.monotonic() - self._written >= POS_EVERY \
+                    and line_time(["POS"], ["-99999999"], motor.baudrate) <= POS_SLOT:
+                if motor.submit_position():
+                    self._written = time.monotonic()
+                    self.counters["positions"] += 1
             if self.lifecycle == "inactive" and time.monotonic() - self._polled > POS_IDLE:
                 # the drive is off: whoever turns the shaft, the frames carry where it is
                 self._polled = time.monotonic()
