@@ -96,7 +96,7 @@ STREAMS: dict[str, Stream] = {
             Field("windows", int, "-", "windows accepted so far", 0, 2**62),
             Field("rejected", int, "-", "windows with too little motion or a poor fit", 0,
                   2**62),
-        ), reliable=False),
+        ), reliable=True),  # 10 Hz, and the horizon follows it: never dropped
         Stream("state", "sensing", "calibrated measurements at the loop period", (
             _f("theta_e", "rad", "encoder wheel angle", -1e6, 1e6),
             _f("x_us", "m", "ultrasound position of the mass", -10.0, 10.0),

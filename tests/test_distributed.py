@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from rthm import messages as messages_module
 from rthm import mil
 from rthm.blocks import kpis
 from rthm.cases import resolve
@@ -124,8 +125,8 @@ def test_a_strangers_client_decodes_every_stream(case_one: dict[str, object]) ->
     assert isinstance(summary, dict)
     assert summary["n_problems"] == 0, summary["problems"]
     documented = set(summary["documented"])
-    assert documented == {"sense", "truth", "drive", "state", "predicted", "force_ref",
-                          "motor_cmd", "latency", "control"}
+    assert documented == {"sense", "truth", "drive", "actuator", "state", "predicted",
+                          "force_ref", "motor_cmd", "latency", "control"}
     # the virtual rig publishes truth; only hardware publishes drive
     assert set(summary["counts"]) == documented - {"drive"}, summary["counts"]
 
@@ -232,14 +233,20 @@ def test_killing_the_logger_leaves_a_recoverable_file(tmp_path: Path) -> None:
     with open(report.out, "rb") as fh:
         messages = list(make_reader(fh).iter_messages())
     assert len(messages) == report.messages > 1000
-    # every stream's sequence numbers are contiguous up to the last flush: nothing lost before
+    # every reliable stream's sequence numbers are contiguous up to the last flush: nothing
+    # lost before it (a best-effort stream, `truth`, may lose a message under load by design:
+    # DESIGN §5, CongestionControl.DROP)
     by_topic: dict[str, list[int]] = {}
     for _, channel, message in messages:
         by_topic.setdefault(channel.topic, []).append(message.sequence)
+    checked = 0
     for topic, seqs in by_topic.items():
-        if topic.endswith("/control"):
+        stream = messages_module.stream_of(topic)
+        if stream == "control" or not messages_module.STREAMS[stream].reliable:
             continue
+        checked += 1
         assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), topic
+    assert checked >= 6  # sense, state, predicted, force_ref, motor_cmd, latency, ...
 
 
 def test_malformed_payloads_on_every_input_stream_are_counted_and_harmless(
