@@ -15,6 +15,8 @@ from rthm.bus import Service, main_for
 from rthm.loop import Estimation, Measurement, initial_tension
 from rthm.rig.interface import rest_position
 
+FUTURE_TOLERANCE = 1.0  # s: an actuator message dated further ahead of the state is refused
+
 
 class EstimationService(Service):
     name = "estimation"
@@ -24,11 +26,13 @@ class EstimationService(Service):
         self.publisher("predicted")
         self.states = self.subscribe("state", triggers=True)
         self.latency = self.subscribe("latency")
-        self.actuator = self.subscribe("actuator")
-        self._act_version = 0
+        # every message, not the latest by t: one dated far ahead (a foreign publisher, a
+        # wrong clock) must not shadow the rig's own
+        self.actuator = self.subscribe("actuator", history=64, keep_older=True)
         # the local horizon follows the rig's measured actuator delay unless it is typed in
         self.follow_delay = c.predictor.horizon_source == "measured" and \
             self.settings.actuator_delay < 0
+        self.delay: float | None = None  # the newest measured actuator delay [s]
         self._version = 0
         self._lat_version = 0
         x_ref = rest_position(c.rig, initial_tension(c), attached=c.run.mode != "free_decay")
@@ -52,10 +56,14 @@ class EstimationService(Service):
             self._lat_version = lat_version
             self.estimation.update_latency(lat["age"])
         if self.follow_delay:
-            act_version, act = self.actuator.take(self._act_version)
-            if act is not None:
-                self._act_version = act_version
-                self.estimation.set_actuator_delay(act["delay"])
+            for act, _ in self.actuator.drain():
+                if act["t"] > msg["t"] + FUTURE_TOLERANCE:
+                    self.counters["future_actuator"] = \
+                        self.counters.get("future_actuator", 0) + 1
+                    continue
+                self.delay = act["delay"]
+            if self.delay is not None:
+                self.estimation.set_actuator_delay(self.delay)  # bounded, rate-limited
         e = self.estimation.step(Measurement(
             t=msg["t"], theta_e=msg["theta_e"], x_us=msg["x_us"], force_meas=msg["force_meas"],
             theta_M=msg["theta_M"],

@@ -121,7 +121,7 @@ class RigService(Service):
         if t - self._delay_published >= self.ACTUATOR_PERIOD:
             self._delay_published = t
             self.publish("actuator", t, delay=est.delay,
-                         raw=est.raw if 0.0 <= est.raw <= 1.0 else 0.0,
+                         raw=est.raw if 0.0 <= est.raw <= 0.2 else 0.0,
                          correlation=est.correlation if -1.0 <= est.correlation <= 1.0
                          else 0.0, windows=est.valid, rejected=est.rejected)
 

@@ -250,13 +250,14 @@ class Service:
     def key(self, stream: str) -> str:
         return messages.STREAMS[stream].key(self.settings.rig)
 
-    def subscribe(self, stream: str, *, history: int = 0,
-                  triggers: bool = False) -> messages.Inbox:
+    def subscribe(self, stream: str, *, history: int = 0, triggers: bool = False,
+                  keep_older: bool = False) -> messages.Inbox:
         """An Inbox fed with ``stream``. ``triggers``: the service's step is driven by this
         stream; in a group, a member's message on it runs :meth:`loop_once` at once in the
         publisher's thread (see :class:`LocalBus`), and :meth:`wait` only has to wake for
         other sources and for timeouts."""
-        inbox = messages.Inbox(stream, history=history, clock=self.monotonic)
+        inbox = messages.Inbox(stream, history=history, clock=self.monotonic,
+                               keep_older=keep_older)
         self.inboxes[stream] = inbox
         origin = None
         if self.local is not None:

@@ -85,6 +85,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         if event.kind == "link-down" and config.run.mode != "hybrid":
             raise ConfigError(f"--event link-down: a {config.run.mode} run has no network "
                               f"link (only hybrid runs have one)")
+        if event.t < 1.0:
+            raise ConfigError(f"--event {event.kind}@{event.t:g}: from 1 s on (a run that "
+                              f"ends sooner has too little to report)")
         if event.t >= config.run.duration:
             raise ConfigError(f"--event {event.kind}@{event.t:g}: after the end of the run "
                               f"(run.duration = {config.run.duration:g} s)")

@@ -165,6 +165,11 @@ class PredictorConfig:
                              "equivalent delay measured online from commanded vs read-back "
                              "motor angle (starting from `horizon`); typed: `horizon` as given",
                              choices=("measured", "typed"))
+    horizon_band: float = _p(0.035, "s", "a measured horizon stays within this much of "
+                             "`horizon` (a foreign or biased measurement cannot take it "
+                             "further; widen it once a rig's delay is known)", lo=0.0, hi=0.2)
+    horizon_rate: float = _p(0.005, "s/s", "largest rate of change of a measured horizon",
+                             lo=0.0, lo_open=True, hi=1.0)
     predict_reference: bool = _p(True, "-", "also extrapolate a load-case force reference "
                                  "(command prediction, 12.1.3)")
     adaptive: bool = _p(True, "-", "predict the substructure's input by horizon + the measured "

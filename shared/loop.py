@@ -142,6 +142,10 @@ class Estimation:
         self.us_gate = c.observer.us_gate / c.rig.r  # [rad]
         self.rejected = 0
         self.horizon = c.predictor.horizon if actuator_delay is None else actuator_delay
+        self.typed_horizon = self.horizon
+        self._horizon_exact = self.horizon
+        self.horizon_band = c.predictor.horizon_band
+        self.horizon_rate = c.predictor.horizon_rate
         self.samples = c.predictor.samples
         self.weights = _Weights(c.predictor.degree, c.predictor.samples, T)
         self.adaptive = adaptive
@@ -173,10 +177,19 @@ class Estimation:
         return predict_general(self.times, self.history, self.times[-1] + horizon, self.degree)
 
     def set_actuator_delay(self, delay: float) -> None:
-        """The local horizon from now on: the actuator's measured equivalent delay [s],
-        rounded to 0.1 ms (the predictor's weights are cached per horizon)."""
-        if math.isfinite(delay) and 0.0 <= delay <= 1.0:
-            self.horizon = round(delay, 4)
+        """Move the local horizon towards the actuator's measured equivalent delay [s]: by at
+        most ``predictor.horizon_rate``·T a sample, never further than
+        ``predictor.horizon_band`` from the typed ``predictor.horizon`` (what a foreign,
+        biased or runaway measurement can do to the loop is bounded here, where it is used);
+        rounded to 0.1 ms (the predictor's weights are cached per horizon). Not finite:
+        ignored."""
+        if not math.isfinite(delay):
+            return
+        lo = max(0.0, self.typed_horizon - self.horizon_band)
+        target = min(max(delay, lo), self.typed_horizon + self.horizon_band)
+        step = self.horizon_rate * self.period
+        self._horizon_exact += min(max(target - self._horizon_exact, -step), step)
+        self.horizon = round(self._horizon_exact, 4)
 
     def update_latency(self, latency: float) -> float:
         self.latency_state, smoothed = self.latency_filter.step(self.latency_state, latency)

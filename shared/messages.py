@@ -90,8 +90,8 @@ STREAMS: dict[str, Stream] = {
                "hold, line, dead time and lag near the motion's frequency), measured online "
                "from commanded vs read-back motor angle (rthm.blocks.actuator_delay), 10 Hz", (
             _f("delay", "s", "the published estimate (smoothed, rate-limited); the typed-in "
-               "`predictor.horizon` until the first window is accepted", 0.0, 1.0),
-            _f("raw", "s", "the latest accepted window's estimate (0: none yet)", 0.0, 1.0),
+               "`predictor.horizon` until the first window is accepted", 0.0, 0.2),
+            _f("raw", "s", "the latest accepted window's estimate (0: none yet)", 0.0, 0.2),
             _f("correlation", "-", "its normalised cross-correlation (0: none yet)", -1.0, 1.0),
             Field("windows", int, "-", "windows accepted so far", 0, 2**62),
             Field("rejected", int, "-", "windows with too little motion or a poor fit", 0,
@@ -272,8 +272,11 @@ class Inbox:
     """
 
     def __init__(self, stream: str, *, log_interval: float = 5.0, history: int = 0,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, keep_older: bool = False) -> None:
         self.stream = stream
+        # history: keep a message whose t is older than the latest's too (the consumer judges
+        # t itself: one message dated far ahead must not shadow every later one)
+        self._keep_older = keep_older
         self._clock = clock  # arrival times (a test's virtual clock; else CLOCK_MONOTONIC)
         self._history: collections.deque[tuple[dict[str, Any], float]] = collections.deque(
             maxlen=max(history, 1)
@@ -323,6 +326,8 @@ class Inbox:
                 self._last_seq = seq
             if self._latest is not None and msg["t"] < self._latest["t"]:
                 self.stale += 1
+                if self._keep_older and self._keep_history:
+                    self._history.append((msg, self._clock()))
                 return
             self._latest = msg
             self._version += 1

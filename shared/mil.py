@@ -169,14 +169,6 @@ def run(
     report_every = max(1, n // 200)
     for k in range(n):
         tk = k * T
-        while pending and pending[0].t <= tk + 1e-9:
-            event = pending.pop(0)
-            if event.kind == "link-down":
-                link_up = False
-            elif event.kind == "estimates-lost":
-                estimates_flow = False
-            else:
-                supervisor.control(event.kind, tk)
         m = sensing.measure(rig.read(tk))
         if drive_on:
             delay_meter.position(tk, m.theta_M)
@@ -184,12 +176,21 @@ def run(
         if measured:
             estimation.set_actuator_delay(delay)
         est = estimation.step(m)
+        if k == 0 and mode != "free_decay":
+            supervisor.estimate(est, tk)
+            if supervisor.control("arm", tk):
+                drive.enable()
+                drive_on = True
+        while pending and pending[0].t <= tk + 1e-9:  # after the arm: a stop at 0 stops
+            event = pending.pop(0)
+            if event.kind == "link-down":
+                link_up = False
+            elif event.kind == "estimates-lost":
+                estimates_flow = False
+            else:
+                supervisor.control(event.kind, tk)
         if estimates_flow:
             supervisor.estimate(est, tk)
-        if k == 0 and mode != "free_decay":
-            supervisor.control("arm", tk)
-            drive.enable()
-            drive_on = True
         if mode == "hybrid":
             # state → substructure → force reference, across the modelled link
             if link_up:
@@ -202,7 +203,10 @@ def run(
             for arrival, (t_echo, F_N, xn, fext) in down.receive_timed(tk):
                 if link_up:
                     refs.add(t_echo, arrival, F_N, (xn, fext))
-            if supervisor.state == "armed" and refs.newest is not None:
+            # started once a reference is in, as the launcher starts a test whose references
+            # flow while it is armed; with none by the staleness limit, started all the same
+            # (the supervisor then finds it stale, as the service would)
+            if supervisor.state == "armed" and (refs.newest is not None or tk >= staleness):
                 supervisor.control("start", tk)
             newest = refs.newest
             supervisor.watch(tk, None if newest is None else (newest[0], newest[1]))
@@ -406,12 +410,16 @@ def compute_kpis(result: RunResult, *, k_P: float, rig: VirtualRig | None = None
     if mode != "free_decay":
         ref, meas = s["force_ref"], s["force_meas"]
         ok = np.isfinite(ref)
-        out["force_mse"] = kpis.force_mse(ref[ok], meas[ok], fs)
-        filt = kpis.lowpass(meas[ok], fs)
-        out["force_peak_error"] = kpis.peak_error(ref[ok], filt)
-        if np.ptp(ref[ok]) > 1e-9:  # a constant reference has no range, delay or shape
-            out["force_nrmse"] = kpis.nrmse(ref[ok], filt)
-            out["rths"] = kpis.rths_criteria(ref[ok], filt, fs, max_lag=_max_lag(cfg))
+        if int(ok.sum()) < 32:
+            # a run a fault ended at once (an e-stop at the start): too little to filter
+            out["force_metrics"] = f"too few samples with a reference ({int(ok.sum())})"
+        else:
+            out["force_mse"] = kpis.force_mse(ref[ok], meas[ok], fs)
+            filt = kpis.lowpass(meas[ok], fs)
+            out["force_peak_error"] = kpis.peak_error(ref[ok], filt)
+            if np.ptp(ref[ok]) > 1e-9:  # a constant reference has no range, delay or shape
+                out["force_nrmse"] = kpis.nrmse(ref[ok], filt)
+                out["rths"] = kpis.rths_criteria(ref[ok], filt, fs, max_lag=_max_lag(cfg))
         out["wire_tension_min"] = float(np.nanmin(s["force_true"]))
         out["wire_tension_max"] = float(np.nanmax(s["force_true"]))
         if rig is not None:
@@ -448,7 +456,9 @@ def compute_kpis(result: RunResult, *, k_P: float, rig: VirtualRig | None = None
             out["psd_ratio_high_mode"] = ratios[-1]["ratio"]
             if "x_N" in b:
                 out["x_N_nrmse"] = kpis.nrmse(b["x_N"], s["x_N"])
-            out["latency_mean"] = float(np.nanmean(s["latency"]))
+            lat = s["latency"]
+            out["latency_mean"] = float(np.nanmean(lat)) if np.isfinite(lat).any() \
+                else math.nan  # no reference ever came back
             if "age" in s:
                 out["age_mean"] = float(np.nanmean(s["age"]))
     return out

@@ -10,6 +10,7 @@ true motor angle, from a least-squares sine fit (not the estimator's cross-corre
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import time
 
@@ -100,6 +101,19 @@ def test_a_motor_that_does_not_follow_its_command_is_not_believed() -> None:
     assert est.state.valid == 0 and est.state.delay == 0.046
 
 
+@pytest.mark.parametrize("gain", [0.9, 1.06])
+def test_a_motor_that_does_not_follow_one_to_one_is_not_believed(gain: float) -> None:
+    """Well correlated but scaled (a speed-limited or slipping drive): no estimate."""
+    est = ActuatorDelayEstimator(initial=0.046)
+    for k in range(600):
+        t = k * 0.02
+        est.command(t, 0.3 * math.sin(W * t))
+        est.position(t, gain * 0.3 * math.sin(W * (t - 0.03)))
+        est.update(t)
+    assert est.state.valid == 0 and est.state.delay == 0.046
+    assert est.state.correlation > 0.999  # the correlation alone would have let it through
+
+
 def test_the_first_measurement_replaces_the_guess_then_changes_are_rate_limited() -> None:
     p = ActuatorDelayParams()
     T = 0.02
@@ -146,13 +160,58 @@ def test_mil_measures_the_virtual_rigs_delay_and_the_horizon_follows_it(dead: fl
     want = cfg.loop.period / 2 + cfg.loop.computation_delay + dead + \
         math.atan(w * cfg.rig.motor_lag) / w
     got = result.kpis["actuator_delay"]
-    # the rig integrates at rig.dt = 1 ms (a target takes effect at the next step, the lag is
-    # its exact discretisation) and the mass pulls on the motor: the continuous closed form
-    # within 1.5 ms
-    assert got["delay"] == pytest.approx(want, abs=0.0015), (got, want)
+    # MIL reads the motor at the ticks only, always at one phase of each target's hold, and
+    # the rig integrates at rig.dt = 1 ms: the continuous closed form within the 2 ms the
+    # hardware estimate is held to (+0.2, +1.5 and -1.0 ms at 10, 19 and 30 ms)
+    assert got["delay"] == pytest.approx(want, abs=0.002), (got, want)
     horizon = result.signals["horizon"]
     assert horizon[-1] == pytest.approx(got["delay"], abs=1e-4)  # the local path uses it
     assert horizon[0] == 0.046  # the typed value until the first window
+
+
+def test_the_horizon_stays_in_its_band_and_moves_at_its_rate_whatever_it_is_told() -> None:
+    """A foreign or runaway measurement (0.99 s, then alternating) moves the local horizon at
+    predictor.horizon_rate at most, and never out of predictor.horizon ± horizon_band."""
+    from rthm.loop import Estimation
+
+    cfg = moving_sine("predictor.horizon_source=measured")
+    p = cfg.predictor
+    est = Estimation(cfg, x_ref=0.2)
+    seen = []
+    for k in range(2000):
+        est.set_actuator_delay(0.99 if k < 1500 else (0.0 if k % 2 else 0.99))
+        seen.append(est.horizon)
+    step = p.horizon_rate * cfg.loop.period
+    assert max(abs(b - a) for a, b in itertools.pairwise(seen)) <= step + 1e-4
+    assert max(seen) == pytest.approx(p.horizon + p.horizon_band, abs=1e-4)
+    est.set_actuator_delay(math.nan)
+    assert est.horizon == seen[-1]
+
+
+def test_the_estimation_service_refuses_an_actuator_message_from_the_future() -> None:
+    """One message dated far ahead must not shadow the rig's own (an Inbox keeps the latest t)."""
+    from test_groups import FakeSession
+
+    from rthm import messages
+    from rthm.bus import ServiceSettings
+    from rthm.services.estimation import EstimationService
+
+    cfg = moving_sine("predictor.horizon_source=measured")
+    svc = EstimationService(ServiceSettings(rig="future"), cfg)
+    svc.attach(FakeSession())
+    svc.setup()
+    state = {"theta_e": 0.0, "x_us": 0.2, "force_meas": 3.0, "theta_M": 0.4, "period": 0.02}
+    svc.actuator.put_message(messages.message("actuator", seq=0, t=1e9, delay=0.19, raw=0.19,
+                                              correlation=1.0, windows=1, rejected=0))
+    for k in range(200):
+        t = k * 0.02
+        svc.actuator.put_message(messages.message("actuator", seq=k + 1, t=t, delay=0.05,
+                                                  raw=0.05, correlation=1.0, windows=1,
+                                                  rejected=0))
+        svc.states.put_message(messages.message("state", seq=k, t=t, **state))
+        svc.loop_once()
+    assert svc.counters["future_actuator"] == 1
+    assert svc.estimation.horizon == pytest.approx(0.05, abs=1e-4)
 
 
 def test_a_typed_horizon_is_not_touched() -> None:

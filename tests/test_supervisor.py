@@ -217,6 +217,22 @@ def test_mil_reaches_the_safe_state_at_the_designed_sample(kind: str) -> None:
     assert result.kpis["wire_tension_min"] >= 0.8 * resolve("hybrid_case1")[1].controller.force_min
 
 
+@pytest.mark.parametrize(("text", "reason", "safe_at"), [
+    ("stop@0", "stop", 0.0),  # after the arm at 0: the test stops there
+    ("estop@0.01", "estop", T),  # between two ticks: at the next
+    ("estimates-lost@0", "no estimate", STALE_STEPS * T),  # the arm's estimate was the last
+    ("link-down@0", "stale force reference", 0.32),  # started at the limit, stale at once
+])
+def test_mil_events_at_the_start_end_the_run_with_a_report(text: str, reason: str,
+                                                           safe_at: float) -> None:
+    result = mil.run(case(), events=[mil.parse_event(text)], staleness=STALE,
+                     safe_hold=HOLD)
+    assert result.kpis["supervisor"]["reason"] == reason
+    assert result.kpis["supervisor"]["safe_at"] == pytest.approx(safe_at, abs=1e-9)
+    assert result.kpis["ended"]["cause"] == reason
+    assert result.kpis["wire_tension_min"] > 0  # the KPIs are there, on what was recorded
+
+
 def test_mil_without_events_runs_to_the_end_with_the_same_decisions() -> None:
     result = mil.run(case(duration=2.0), staleness=STALE, safe_hold=HOLD)
     assert result.signals["t"].size == 100 and "ended" not in result.kpis

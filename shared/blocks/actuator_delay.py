@@ -13,7 +13,8 @@ best aligns the two over the last ``window`` seconds: the maximum of the normali
 cross-correlation of the detrended read-back θ_M(t_j) with the command θ_cmd(t_j − D), on a
 grid of ``resolution`` refined by a parabola through the peak. For a narrow-band motion (the
 decay at the physical mode, a sine load) that is the phase delay at its frequency. A window
-with too little motion (``min_motion``) or a poor fit (``min_correlation``) gives no estimate;
+with too little motion (``min_motion``), a poor fit (``min_correlation``) or a gain off one
+(``max_gain_error``: a speed-limited or slack motor) gives no estimate;
 the published one is ``initial`` (the typed-in horizon) until the first window is accepted,
 which replaces it at once; from then on the median of the latest ``median`` window
 estimates, rate-limited to ``max_rate`` (DESIGN §4: robust smoothing, bounded rate of
@@ -44,6 +45,8 @@ class ActuatorDelayParams:
     min_motion: float = 0.002  # RMS of the detrended command below which nothing is learnt
     min_correlation: float = 0.999  # a linear position servo fits to 0.99999; a speed-limited
     # or slack one (a limit cycle) does not, and its "delay" would pull the horizon along
+    max_gain_error: float = 0.03  # a position servo's angle follows its target one to one:
+    # a window whose best-fit gain is further from 1 (speed-limited, slack) is refused
     median: int = 5  # window estimates in the running median
     max_rate: float = 0.01  # largest change of the published estimate per second [s/s]
 
@@ -54,6 +57,8 @@ class ActuatorDelayParams:
                 raise ValueError(f"actuator delay: {name} must be > 0 (got {value!r})")
         if not self.max_delay < self.window / 2:
             raise ValueError("actuator delay: max_delay must be under half the window")
+        if not (math.isfinite(self.max_gain_error) and self.max_gain_error > 0):
+            raise ValueError("actuator delay: max_gain_error must be > 0")
         if not 0 < self.min_correlation <= 1:
             raise ValueError("actuator delay: min_correlation must be in (0, 1]")
         if self.median < 1:
@@ -94,6 +99,7 @@ class ActuatorDelayEstimator:
         self._next = -math.inf
         self._last_t = math.nan
         self._started = False  # a measurement has replaced ``initial``
+        self._median_of, self._median = -1, math.nan
         self.state = DelayEstimate(delay=self.initial, raw=math.nan, correlation=math.nan,
                                    valid=0, rejected=0)
 
@@ -136,7 +142,9 @@ class ActuatorDelayEstimator:
                 self._raw.append(raw)
             s.raw, s.correlation = raw, corr
         if self._raw and math.isfinite(self._last_t):
-            target = float(np.median(np.asarray(self._raw)))
+            if self._median_of != s.valid:  # the median changes only with a new window
+                self._median_of, self._median = s.valid, float(np.median(np.asarray(self._raw)))
+            target = self._median
             if s.valid == 1 and len(self._raw) == 1 and not self._started:
                 s.delay = target  # the first measurement replaces the typed-in guess at once
             else:
@@ -181,6 +189,11 @@ class ActuatorDelayEstimator:
         best = float(corr[i])
         if best < p.min_correlation:
             return math.nan, best  # a poor fit: the motor does not follow its command
+        x = np.interp(tp - fine[i], tc, xc)
+        x = _detrend(tp, x)
+        gain = float(x @ y) / float(x @ x) if float(x @ x) > 0 else math.nan
+        if not abs(gain - 1.0) <= p.max_gain_error:
+            return math.nan, best  # it follows, but not one to one: saturated or slack
         if i == 0 or i == fine.size - 1:
             return float(fine[i]), best
         # the parabola through the peak and its neighbours

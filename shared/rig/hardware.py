@@ -68,7 +68,7 @@ POS_IDLE = 0.1  # s between position reads while the drive is off
 # estimate from read-backs at one phase is off by up to a fraction of the period). 7 ms shares
 # no divisor with a 20 ms loop; a target arriving meanwhile waits at most the exchange.
 POS_EVERY = 0.007
-POS_SLOT = 0.0025
+POS_SLOT = 0.003  # s: a POS exchange of up to 10 answer digits is 2.6 ms at 57600
 
 
 # -- configuration ------------------------------------------------------------------------------
