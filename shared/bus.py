@@ -235,8 +235,10 @@ class Service:
         self.state: str = "configured"
         self.session: Any = None
         self.local: LocalBus | None = None  # set when the service runs in a group
-        self.control = messages.Inbox("control")
-        self._control_version = 0
+        # every command in the order it came, whatever its t: an estop followed by a start
+        # within one step, or after a message dated far ahead, must not be lost (DESIGN §4:
+        # stop and e-stop are always honoured)
+        self.control = messages.Inbox("control", history=64, keep_older=True)
         self.started_at = time.monotonic()
         # one step at a time: the service's own loop, or a step a group member's publication
         # runs in its thread (subscribe(..., triggers=True))
@@ -352,9 +354,7 @@ class Service:
             self.control_wakes.notify()  # a loop asleep in wait() sees the command at once
 
     def poll_control(self) -> None:
-        version, msg = self.control.take(self._control_version)
-        if msg is not None:
-            self._control_version = version
+        for msg, _ in self.control.drain():
             self.on_control(msg["command"])
 
     def run(self) -> int:

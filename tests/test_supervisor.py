@@ -319,3 +319,19 @@ def test_the_service_reaches_the_safe_state_at_the_designed_sample(kind: str) ->
     assert all(on for k, (_, on) in sent.items() if 1 <= k < disabled)
     silent = set(range(at, k_safe)) if kind == "estimates-lost" else set()
     assert set(range(k_safe + HOLD_STEPS + 1)) - set(sent) == silent
+
+
+def test_an_estop_is_never_lost_to_a_later_command_or_a_message_from_the_future() -> None:
+    """Two commands within one step, and a foreign one dated far ahead before them: each is
+    taken in the order it came (the control Inbox keeps them all)."""
+    act, clock, _ = service(case())
+    act.inputs.put_message(messages.message(
+        "predicted", seq=0, t=0.0, theta_w=0.0, theta_w_pred=0.0, x_P_hat=0.2, x_pred=0.2,
+        force_hat=7.0, force_meas=7.0, theta_M=0.4, horizon=0.04, horizon_sub=0.06))
+    act._step()
+    for seq, (t, command) in enumerate([(0.0, "arm"), (1e9, "start"), (0.02, "estop"),
+                                        (0.02, "start")]):
+        act.control.put_message(messages.message("control", seq=seq, t=t, command=command))
+    clock.now = EPOCH + T
+    act._step()
+    assert act.state == "safe" and act.reason == "estop"
