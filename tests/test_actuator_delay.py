@@ -236,8 +236,9 @@ SYNCHRONOUS = pytest.mark.xfail(
 
 
 @pytest.mark.zenoh
-@pytest.mark.parametrize("baud", [9600, 115200])
-@pytest.mark.parametrize("dead", [0.010, 0.019, pytest.param(0.030, id="0.03")])
+@pytest.mark.parametrize(("baud", "dead"), [
+    (9600, 0.010), (9600, 0.019), (9600, 0.030), (57600, 0.019), (115200, 0.010),
+    (115200, 0.019), (115200, 0.030)])
 def test_on_the_emulated_hardware_the_estimate_is_within_2_ms_of_the_truth(
         baud: int, dead: float, request: pytest.FixtureRequest) -> None:
     """A 20 ms loop sends a 0.5 Hz sine through the FAULHABER driver to the emulator, as the
@@ -246,6 +247,7 @@ def test_on_the_emulated_hardware_the_estimate_is_within_2_ms_of_the_truth(
     the backend puts a POS of its own between the targets)."""
     if baud == 9600 and dead == 0.030:
         request.applymarker(SYNCHRONOUS)
+    assert_lone_positions = baud >= 57600  # the backend's own POS between the targets
     from rthm.rig.emulated import EmulatedRig
     from rthm.rig.hardware import HardwareConfig, SerialBackend
 
@@ -281,9 +283,12 @@ def test_on_the_emulated_hardware_the_estimate_is_within_2_ms_of_the_truth(
                     est.position(drive["position_t"], drive["position"])
                 est.update(t)
             backend.deactivate()
+            lone = backend.counters["positions"]
         finally:
             backend.close()
         truth = np.array([(row[5], row[3]) for row in rig.truth])
+    # ~1 in 7 ms between the batches where the line has room, none at 9600
+    assert (lone > duration / 0.02) if assert_lone_positions else lone == 0, lone
     tc = np.array(commands)
     keep = (truth[:, 0] > start + 4.0) & (truth[:, 0] < tc[-1, 0])
     phase_cmd = sine_phase(tc[:, 0] - start, tc[:, 1])
