@@ -316,7 +316,7 @@ class Launcher:
         key = str(sample.key_expr)
         try:
             stream = messages.stream_of(key)
-            if stream in ("latency", "motor_cmd", "control"):
+            if stream in ("latency", "motor_cmd", "control", "actuator"):
                 msg = messages.decode(stream, sample.payload.to_bytes())
                 self.latest[stream] = msg
                 if stream == "control" and msg["command"] in ("stop", "estop"):
@@ -356,9 +356,11 @@ class Launcher:
             return
         lat = self.latest.get("latency", {})
         cmd = self.latest.get("motor_cmd", {})
+        act = self.latest.get("actuator", {})
         line = (f"\r t {t:7.1f}/{duration:.0f} s  state {cmd.get('state', '-'):>9}  "
                 f"latency {1e3 * lat.get('latency', math.nan):6.1f} ms  "
                 f"in use {1e3 * lat.get('age', math.nan):5.1f} ms  "
+                f"actuator {1e3 * act.get('delay', math.nan):5.1f} ms  "
                 f"horizon+ {1e3 * lat.get('latency_smoothed', math.nan):5.1f} ms  "
                 f"force {cmd.get('force_ref', math.nan):6.2f} N ")
         sys.stderr.write(line)
@@ -378,7 +380,7 @@ class Launcher:
             # router, and every Python callback here holds up the routing of that message
             stream_subs = [session.declare_subscriber(messages.STREAMS[s].key(self.dep.rig),
                                                       self._on_stream)
-                           for s in ("latency", "motor_cmd", "control")]
+                           for s in ("latency", "motor_cmd", "control", "actuator")]
             control = session.declare_publisher(
                 messages.STREAMS["control"].key(self.dep.rig),
                 congestion_control=zenoh.CongestionControl.BLOCK, express=True,
