@@ -112,9 +112,11 @@ class RigService(Service):
         meter = self.delay_meter
         if self.enabled:
             drive = self.backend.drive()
-            if drive is None:  # the virtual rig: the frame's motor angle is the one at t
+            if self.hardware.backend == "virtual":  # the frame's motor angle is the one at t
                 meter.position(t, position)
-            elif drive["position_t"] > self._position_t:
+            elif drive is not None and drive["position_t"] > self._position_t:
+                # hardware: the read-back at the instant the controller took it (none before
+                # the first acknowledged target; the frame's angle is an older POS)
                 self._position_t = drive["position_t"]
                 meter.position(drive["position_t"], drive["position"])
         est = meter.update(t)
