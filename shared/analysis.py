@@ -497,16 +497,17 @@ def _bode_figure(p: _Params, path: Path) -> None:
         plt.close(fig)
 
 
-def _predictor_figure(p: _Params, path: Path) -> None:
+def _predictor_figure(p: _Params, path: Path, measured: float | None = None) -> None:
     f = _BODE_FREQS
-    horizons = sorted({0.035, 0.046, p.horizon})
+    horizons = sorted({0.035, 0.046, p.horizon, *([measured] if measured is not None else [])})
     fig, (ax_gain, ax_phase) = plt.subplots(2, 1, figsize=(8, 6.5), sharex=True)
     try:
         for h in horizons:
             gain, phase_error = predictor_error(
                 degree=p.degree, samples=p.samples, horizon=h, dt=p.period, freqs=f
             )
-            label = f"h = {h * 1e3:.0f} ms" + (" (configured)" if h == p.horizon else "")
+            label = f"h = {h * 1e3:.0f} ms" + (" (configured)" if h == p.horizon else
+                                                " (measured)" if h == measured else "")
             ax_gain.loglog(f, gain, label=label)
             ax_phase.semilogx(f, phase_error, label=label)
         ax_gain.axhline(1.0, color="0.5", lw=0.8, ls="--")
@@ -527,7 +528,7 @@ def _predictor_figure(p: _Params, path: Path) -> None:
         plt.close(fig)
 
 
-def _damping_figure(p: _Params, path: Path) -> None:
+def _damping_figure(p: _Params, path: Path, measured: float | None = None) -> None:
     horizons = np.linspace(0.0, 0.07, 281)
     h_eq = p.equivalent_delay()
     added = np.array([p.damping(h_eq - h) for h in horizons])
@@ -549,6 +550,9 @@ def _damping_figure(p: _Params, path: Path) -> None:
             color="C1",
             label=f"configured {p.horizon * 1e3:.1f} ms",
         )
+        if measured is not None:
+            ax.plot([measured * 1e3], [p.damping(h_eq - measured)], "s", color="C2",
+                    label=f"measured actuator delay {measured * 1e3:.1f} ms (end of run)")
         ax.set_xlabel("predictor horizon [ms]")
         ax.set_ylabel("added damping ratio [–]")
         ax.set_title(
@@ -563,7 +567,8 @@ def _damping_figure(p: _Params, path: Path) -> None:
         plt.close(fig)
 
 
-def analysis_figures(config: Mapping[str, Any], out_dir: Path) -> dict[str, Path]:
+def analysis_figures(config: Mapping[str, Any], out_dir: Path, *,
+                     measured: float | None = None) -> dict[str, Path]:
     """Write the analysis figures for one configuration.
 
     Parameters
@@ -578,7 +583,8 @@ def analysis_figures(config: Mapping[str, Any], out_dir: Path) -> dict[str, Path
     dict
         ``{"bode": …/bode.png, "predictor": …/predictor.png, "damping": …/damping.png}``:
         Bode plots of F/F_ref and F/θ_w (Fig. 8.3), predictor gain and phase error for
-        h ∈ {35 ms, 46 ms, configured}, and added damping (12.3) against the horizon.
+        h ∈ {35 ms, 46 ms, configured, ``measured``}, and added damping (12.3) against the
+        horizon, with the run's measured actuator delay marked when given.
     """
     p = _Params(config)
     out = Path(out_dir)
@@ -589,6 +595,6 @@ def analysis_figures(config: Mapping[str, Any], out_dir: Path) -> dict[str, Path
         "damping": out / "damping.png",
     }
     _bode_figure(p, paths["bode"])
-    _predictor_figure(p, paths["predictor"])
-    _damping_figure(p, paths["damping"])
+    _predictor_figure(p, paths["predictor"], measured)
+    _damping_figure(p, paths["damping"], measured)
     return paths

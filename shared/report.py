@@ -450,7 +450,9 @@ def write_report(result: RunResult, out_dir: Path) -> Path:
     analysis_html: str
     try:
         summary = analysis_summary(result.config)
-        paths = analysis_figures(result.config, out)
+        delay = result.kpis.get("actuator_delay") or {}
+        measured = float(delay["delay"]) if delay.get("windows") else None
+        paths = analysis_figures(result.config, out, measured=measured)
     except ValueError as exc:
         analysis_html = f'<p class="note">Analysis unavailable: {html.escape(str(exc))}</p>'
     else:
