@@ -633,7 +633,8 @@ def main_for(cls: type[Service], argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog=f"rthm service {cls.name}")
     p.add_argument("--config", required=True, help="service configuration file (TOML)")
     args = p.parse_args(argv)
-    logging.basicConfig(level=logging.WARNING, format=f"%(asctime)s {cls.name} %(message)s")
+    logging.basicConfig(level=logging.WARNING,
+                        format=f"%(asctime)s {cls.name} %(levelname)s %(message)s")
     try:
         settings, config = load_service_file(Path(args.config))
     except ConfigError as exc:

@@ -229,7 +229,8 @@ def cmd_service(args: argparse.Namespace) -> int:
         return int(module.main(["--config", configs[0]]))
     import logging
 
-    logging.basicConfig(level=logging.WARNING, format=f"%(asctime)s {args.name} %(message)s")
+    logging.basicConfig(level=logging.WARNING,
+                        format=f"%(asctime)s {args.name} %(levelname)s %(message)s")
     services: list[Service] = []
     for name, path in zip(members, configs, strict=True):
         module = importlib.import_module(f"rthm.services.{name}")

@@ -29,6 +29,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -281,12 +282,15 @@ class Launcher:
                 p.wait()
 
     def _log_tail(self, name: str) -> str:
+        """What a service that died said last about why: its last ERROR record (the last line
+        of its traceback, if one follows), not a warning logged while it shut down (a late
+        answer the driver discarded after the fault); else its log's last line."""
         path = self.out / "logs" / f"{name}.log"
         try:
             lines = path.read_text(errors="replace").strip().splitlines()
         except FileNotFoundError:
             return ""
-        return lines[-1] if lines else ""
+        return cause_line(lines)
 
     # -- zenoh -----------------------------------------------------------------------------
     def _session(self) -> Any:
@@ -753,6 +757,25 @@ def _report_incomplete(launcher: Launcher, out: Path, config: Config, name: str,
           f"{launcher.ended_at:.2f} s): report of the data up to then: {path or out}",
           file=sys.stderr)
     return code
+
+
+_RECORD = re.compile(r"^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3} \S+ ([A-Z]+) ")
+
+
+def cause_line(lines: list[str]) -> str:
+    """The line of a service log (``TIME SERVICE LEVEL message`` records, tracebacks under
+    them) that names why it failed: the last ERROR or CRITICAL record, or the last line of
+    the traceback under it; the last line when there is none."""
+    if not lines:
+        return ""
+    levels = {i: m.group(1) for i, line in enumerate(lines) if (m := _RECORD.match(line))}
+    starts = sorted(levels)
+    errors = [i for i in starts if levels[i] in ("ERROR", "CRITICAL")]
+    if not errors:
+        return lines[-1]
+    first = errors[-1]
+    end = next((i for i in starts if i > first), len(lines))
+    return lines[end - 1]
 
 
 def check_ports(hw: HardwareConfig) -> None:

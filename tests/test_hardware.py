@@ -216,3 +216,20 @@ def test_fault_schedule_parsing() -> None:
     for bad in ("motor-silent", "melt@1", "sensor-stall@-1", "sensor-stall@soon"):
         with pytest.raises(ValueError, match="--fault"):
             Fault.parse(bad)
+
+
+def test_the_cause_a_dying_service_names_is_its_error_not_a_later_warning() -> None:
+    """A driver's warning while the rig shuts down (a late answer it discarded) must not hide
+    the fault the launcher reports; a traceback's last line names the exception."""
+    from rthm.launch import cause_line
+
+    fault = "2026-12-17 22:13:51,000 rig ERROR rig: hardware fault: no frame (DI written)"
+    log = ["2026-12-17 22:13:50,100 rig WARNING a warning before", fault,
+           "2026-12-17 22:13:51,416 rig WARNING /dev/pts/3: discarded late answer '130658'"]
+    assert cause_line(log) == fault
+    trace = ["2026-12-17 22:13:51,000 estimation ERROR estimation failed",
+             "Traceback (most recent call last):", '  File "x.py", line 1', "ValueError: boom",
+             "2026-12-17 22:13:52,000 estimation WARNING after"]
+    assert cause_line(trace) == "ValueError: boom"
+    assert cause_line(["no record format at all"]) == "no record format at all"
+    assert cause_line([]) == ""
