@@ -61,7 +61,8 @@ class EstimationService(Service):
                     self.counters["future_actuator"] = \
                         self.counters.get("future_actuator", 0) + 1
                     continue
-                self.delay = act["delay"]
+                if act["windows"] > 0:  # before the first window it is only the guess
+                    self.delay = act["delay"]
             if self.delay is not None:
                 self.estimation.set_actuator_delay(self.delay)  # bounded, rate-limited
         e = self.estimation.step(Measurement(

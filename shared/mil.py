@@ -172,8 +172,9 @@ def run(
         m = sensing.measure(rig.read(tk))
         if drive_on:
             delay_meter.position(tk, m.theta_M)
-        delay = delay_meter.update(tk).delay
-        if measured:
+        metered = delay_meter.update(tk)
+        delay = metered.delay
+        if measured and metered.valid > 0:  # before the first window it is only the guess
             estimation.set_actuator_delay(delay)
         est = estimation.step(m)
         if k == 0 and mode != "free_decay":

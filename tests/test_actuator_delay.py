@@ -214,6 +214,16 @@ def test_the_estimation_service_refuses_an_actuator_message_from_the_future() ->
     assert svc.estimation.horizon == pytest.approx(0.05, abs=1e-4)
 
 
+def test_a_typed_horizon_beyond_the_search_stays_until_something_is_measured() -> None:
+    """The estimator searches up to 0.2 s and starts from min(horizon, 0.2); the horizon must
+    not drift towards that clamped guess when nothing has been measured."""
+    cfg = moving_sine("predictor.horizon_source=measured", "predictor.horizon=0.3",
+                      "load.amplitude=0.001", "run.duration=5")
+    result = mil.run(cfg)
+    assert result.kpis["actuator_delay"]["windows"] == 0
+    assert np.all(result.signals["horizon"] == 0.3)
+
+
 def test_a_typed_horizon_is_not_touched() -> None:
     result = mil.run(moving_sine("rig.motor_dead_time=0.030", "predictor.horizon_source=typed"))
     assert np.all(result.signals["horizon"] == 0.046)
