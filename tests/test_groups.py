@@ -195,7 +195,9 @@ def ended(services: list[Service], threads: list[threading.Thread]) -> None:
     for svc in services:
         svc.stop.set()
     for th in threads:
-        th.join(5.0)
+        # longer than any wait() of the services here (Triggered waits up to 5 s, and a stop
+        # does not wake it): with 5 s as well, a loaded host lost the race now and then
+        th.join(10.0)
         assert not th.is_alive()
 
 
