@@ -73,6 +73,7 @@ class RigService(Service):
         self._acknowledged = -math.inf
         self._sample_of: dict[float, float] = {}  # arrival → sample time of recent commands
         self.enabled = False
+        self._applied_at = -math.inf  # CLOCK_MONOTONIC of the last command taken
         self.latched = False  # the drive was disabled here: no enable for the rest of the run
         self.fault = ""
         self.state = "running"
@@ -92,7 +93,7 @@ class RigService(Service):
         self._measure_delay(t, frame.motor_position)
         truth = self.backend.truth()
         if truth is not None:
-            self.publish("truth", t, cmd_delay=self.cmd_delay, **truth)
+            self.publish("truth", t, cmd_delay=_finite(self.cmd_delay), **truth)
         drive = self.backend.drive()
         if drive is not None and drive["acknowledged"] > self._acknowledged:
             self._acknowledged = drive["acknowledged"]
@@ -127,12 +128,42 @@ class RigService(Service):
                          correlation=est.correlation if -1.0 <= est.correlation <= 1.0
                          else 0.0, windows=est.valid, rejected=est.rejected)
 
+    def _refused(self, cmd: dict[str, object], arrived: float) -> str | None:
+        """Why a command that would drive the motor is not taken, or None. The lowest layer
+        checks for itself whatever reaches it (a foreign or corrupted publisher): a target
+        beyond the hardware's soft limits, or dated ahead of this clock or older than the
+        watchdog. A disable is always taken."""
+        if not cmd["enabled"]:
+            return None
+        angle, t = float(cmd["angle"]), float(cmd["t"])  # type: ignore[arg-type]
+        hw = self.hardware
+        if not hw.angle_min <= angle <= hw.angle_max:
+            return "beyond_limits"
+        if self.settings.epoch <= 0.0:
+            return None  # this host does not have the rig clock: times cannot be judged here
+        if t > arrived + self.settings.future:
+            return "future"
+        if t < arrived - self.WATCHDOG:
+            return "too_old"
+        return None
+
     def _apply_command(self) -> None:
         backend = self.backend
         version, cmd = self.commands.take(self._cmd_version)
         if cmd is not None:
             self._cmd_version = version
             arrived = self.commands.received_at - self.clock.epoch  # rig time
+            refused = self._refused(cmd, arrived)
+            if refused is not None:
+                key = f"refused_{refused}"
+                self.counters[key] = self.counters.get(key, 0) + 1
+                if self.counters[key] == 1:
+                    log.warning("rig: refused a motor command (%s: angle %r, t %r, received "
+                                "at %.3f); the drive keeps its last target", refused,
+                                cmd["angle"], cmd["t"], arrived)
+                cmd = None
+        if cmd is not None:
+            self._applied_at = time.monotonic()
             self.cmd_delay = arrived - cmd["t"]
             if cmd["enabled"] and not self.enabled:
                 # enable only on the arm step (DESIGN §7), and never again after this service
@@ -152,7 +183,7 @@ class RigService(Service):
                 self._sample_of[arrived] = cmd["t"]
                 if len(self._sample_of) > 64:
                     del self._sample_of[next(iter(self._sample_of))]
-        if self.enabled and time.monotonic() - self.commands.received_at > self.WATCHDOG:
+        if self.enabled and time.monotonic() - self._applied_at > self.WATCHDOG:
             backend.deactivate()  # the actuation went silent: the drive does not hold on
             self.enabled = False
             self.latched = True
@@ -174,6 +205,8 @@ class RigService(Service):
         if backend is not None and backend.lifecycle != "error":
             try:
                 backend.deactivate()
+                if self.enabled:
+                    log.warning("rig: drive disabled (shutdown)")
             except BackendError as exc:
                 log.error("rig: could not disable the drive: %s", exc)
         self.enabled = False

@@ -4,8 +4,9 @@ A service is a thin adapter (STYLE 5): Zenoh callbacks decode and store into an
 :class:`~rthm.messages.Inbox` (STYLE 8); the service's own loop reads, steps its blocks and
 publishes. One session per process, always closed (DESIGN §5); publishers are declared once;
 SIGINT/SIGTERM set an event and the service makes its output safe, undeclares and closes within
-``stop_timeout``; a second signal exits at once (STYLE 11), after :meth:`Service.last_words`
-(the actuation's disable).
+``stop_timeout``; further signals never cut that short, and a shutdown that overruns ends
+in :meth:`Service.last_words` (the actuation's disable) and an exit. A process started by a
+launcher ends with it, even when the launcher is killed (:func:`bind_to_launcher`).
 """
 
 from __future__ import annotations
@@ -79,6 +80,8 @@ class ServiceSettings:
     # scheduling stalls of a loaded 2-core machine; the feedforward's wheel angle stays live.
     staleness: float = 0.5
     safe_hold: float = 0.5  # actuation: hold pretension this long before disabling [s]
+    # a message dated more than this ahead of the receiver's rig clock is refused [s]
+    future: float = 0.25
     stream_period: float = 0.004  # virtual rig: raw frame period [s]
     actuator_delay: float = -1.0  # estimation: h_act [s]; < 0 takes predictor.horizon
     fixed_horizon: bool = False  # estimation: predictor.fixed_latency, not the measured one
@@ -114,8 +117,19 @@ def settings_from_dict(data: dict[str, Any]) -> ServiceSettings:
     zknown = set(ZenohSettings.__dataclass_fields__)
     for key in z:
         _check(key in zknown, f"unknown key zenoh.{key}")
+    for key in ("listen", "connect"):
+        value = z.get(key, [])
+        _check(isinstance(value, list | tuple) and all(isinstance(e, str) and e for e in value),
+               f"zenoh.{key} must be a list of endpoints like \"tcp/127.0.0.1:7447\" "
+               f"(got {value!r})")
+    for key in ("lease", "connect_timeout"):
+        value = z.get(key, 1.0)
+        _check(isinstance(value, int | float) and not isinstance(value, bool),
+               f"zenoh.{key} must be a number of seconds (got {value!r})")
+    _check(isinstance(z.get("mode", "peer"), str), f"zenoh.mode must be a string (got "
+           f"{z.get('mode')!r})")
     zs = ZenohSettings(
-        mode=str(z.get("mode", "peer")),
+        mode=z.get("mode", "peer"),
         listen=tuple(z.get("listen", ())),
         connect=tuple(z.get("connect", ())),
         lease=float(z.get("lease", 1.0)),
@@ -123,13 +137,28 @@ def settings_from_dict(data: dict[str, Any]) -> ServiceSettings:
     )
     _check(zs.mode in ("peer", "client", "router"), f"zenoh.mode must be peer, client or "
            f"router (got {zs.mode!r})")
-    _check(zs.lease > 0, f"zenoh.lease must be > 0 s (got {zs.lease})")
+    _check(0 < zs.lease <= 60, f"zenoh.lease must be in (0, 60] s (got {zs.lease})")
+    _check(0 < zs.connect_timeout <= 600,
+           f"zenoh.connect_timeout must be in (0, 600] s (got {zs.connect_timeout})")
     s = ServiceSettings(zenoh=zs, hardware=dict(hardware), **service)
     _check(bool(s.rig) and "/" not in s.rig and "*" not in s.rig,
            f"service.rig must be a plain name (got {s.rig!r})")
-    _check(s.staleness > 0, f"service.staleness must be > 0 s (got {s.staleness})")
-    _check(s.stop_timeout > 0, f"service.stop_timeout must be > 0 s (got {s.stop_timeout})")
-    _check(s.stream_period > 0, f"service.stream_period must be > 0 s (got {s.stream_period})")
+    for key in ("epoch", "stop_timeout", "staleness", "safe_hold", "future", "stream_period",
+                "actuator_delay"):
+        value = getattr(s, key)
+        _check(math.isfinite(value), f"service.{key} must be finite (got {value!r})")
+    _check(math.isfinite(zs.lease) and math.isfinite(zs.connect_timeout),
+           f"zenoh.lease and zenoh.connect_timeout must be finite (got {zs.lease!r}, "
+           f"{zs.connect_timeout!r})")
+    _check(0 < s.staleness <= 10, f"service.staleness must be in (0, 10] s (got {s.staleness})")
+    _check(0 < s.stop_timeout <= 60,
+           f"service.stop_timeout must be in (0, 60] s (got {s.stop_timeout})")
+    _check(0 <= s.safe_hold <= 10, f"service.safe_hold must be in [0, 10] s (got {s.safe_hold})")
+    _check(0 < s.future <= 10, f"service.future must be in (0, 10] s (got {s.future})")
+    _check(0 < s.stream_period <= 1,
+           f"service.stream_period must be in (0, 1] s (got {s.stream_period})")
+    _check(s.actuator_delay <= 1, f"service.actuator_delay must be <= 1 s (got "
+           f"{s.actuator_delay})")
     _check(0 <= s.priority <= 99,
            f"service.priority must be an integer 0-99 (got {s.priority!r})")
     return s
@@ -258,8 +287,11 @@ class Service:
         stream; in a group, a member's message on it runs :meth:`loop_once` at once in the
         publisher's thread (see :class:`LocalBus`), and :meth:`wait` only has to wake for
         other sources and for timeouts."""
+        # a host that shares the rig clock (the launcher gave it the epoch) judges t against
+        # it; any other against what it has seen of the sender's clock
         inbox = messages.Inbox(stream, history=history, clock=self.monotonic,
-                               keep_older=keep_older)
+                               keep_older=keep_older, future=self.settings.future,
+                               now=self.clock.now if self.settings.epoch > 0 else None)
         self.inboxes[stream] = inbox
         origin = None
         if self.local is not None:
@@ -359,7 +391,9 @@ class Service:
 
     def run(self) -> int:
         """Open the session, serve until stopped, shut down safely. Returns the exit code."""
-        install_signal_handlers(self.stop, self.last_words)
+        begin = install_signal_handlers(self.stop, self.last_words,
+                                        grace=self.settings.stop_timeout + SHUTDOWN_MARGIN)
+        bind_to_launcher(begin)
         tight_timers()
         if not set_priority(self.name, self.settings.priority):
             return 2
@@ -500,6 +534,10 @@ def open_session(name: str, zs: ZenohSettings) -> Any:
         return None
 
 
+SHUTDOWN_MARGIN = 2.0
+"""s a shutdown may take beyond the services' ``stop_timeout`` before the process is forced
+out (after its last words)."""
+
 SAFETY_ORDER = ("actuation", "substructure", "estimation", "sensing", "rig", "logger")
 """The order services of one process are made safe and closed in: the motor first."""
 
@@ -533,7 +571,10 @@ def run_group(services: Sequence[Service]) -> int:
         for svc in sorted(services, key=_safety_rank):
             svc.last_words()
 
-    install_signal_handlers(signalled, last_words)
+    begin = install_signal_handlers(
+        signalled, last_words,
+        grace=sum(svc.settings.stop_timeout for svc in services) + SHUTDOWN_MARGIN)
+    bind_to_launcher(begin)
     name = "+".join(svc.name for svc in services)
     tight_timers()
     if not set_priority(name, max(svc.settings.priority for svc in services)):
@@ -577,22 +618,81 @@ def run_group(services: Sequence[Service]) -> int:
 
 
 def install_signal_handlers(stop: threading.Event,
-                            last_words: Callable[[], None] | None = None) -> None:
-    """SIGINT/SIGTERM set ``stop``; a second one exits at once, after ``last_words``."""
+                            last_words: Callable[[], None] | None = None, *,
+                            grace: float | None = None) -> Callable[[str], None]:
+    """SIGINT/SIGTERM set ``stop``: the service makes its output safe and shuts down.
+
+    A second or third signal never cuts that short (it is logged and the shutdown goes on):
+    an operator's repeated Ctrl-C, or a SIGTERM after a SIGINT, must not leave the motor
+    enabled or a process behind. The shutdown is bounded instead: ``grace`` [s] after it
+    began, if the process is still here, ``last_words`` (the actuation's disable) and exit.
+    Returns ``begin(reason)``, which starts the same shutdown from another cause (the
+    launcher gone, :func:`bind_to_launcher`).
+    """
+    begun = threading.Event()
+
+    def give_up(code: int) -> None:
+        log.error("the shutdown took longer than %.1f s: forced out", grace)
+        if last_words is not None:
+            try:
+                last_words()
+            except Exception:  # leaving regardless: nothing may keep the process here
+                pass
+        os._exit(code)
+
+    def begin(reason: str, code: int = 1) -> None:
+        if begun.is_set():
+            log.warning("%s while stopping: the shutdown goes on", reason)
+            return
+        begun.set()
+        stop.set()
+        if grace is not None:
+            timer = threading.Timer(grace, give_up, args=(code,))
+            timer.daemon = True
+            timer.start()
 
     def handler(signum: int, frame: FrameType | None) -> None:
-        if stop.is_set():
-            if last_words is not None:
-                try:
-                    last_words()
-                except Exception:  # leaving regardless: nothing may keep the process here
-                    pass
-            os._exit(128 + signum)
-        stop.set()
+        begin(signal.Signals(signum).name, 128 + signum)
 
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGINT, handler)
         signal.signal(signal.SIGTERM, handler)
+    return begin
+
+
+PR_SET_PDEATHSIG = 1  # prctl(2)
+LAUNCHER_ENV = "RTHM_LAUNCHER_PID"
+"""The environment variable a launcher sets to its PID in every service process it starts."""
+
+
+def bind_to_launcher(begin: Callable[[str], None], *, period: float = 0.2) -> int | None:
+    """End this process, safely, when the launcher that started it dies (even by SIGKILL).
+
+    Two mechanisms, as a process supervisor would: the kernel's parent-death signal
+    (``prctl(PR_SET_PDEATHSIG, SIGTERM)``: the same shutdown as a SIGTERM), and a thread that
+    checks every ``period`` that the parent is still the launcher (where prctl is missing,
+    and for a launcher that died before the prctl). Returns the launcher's PID, or None when
+    the process was not started by a launcher (:data:`LAUNCHER_ENV` unset)."""
+    text = os.environ.get(LAUNCHER_ENV, "")
+    try:
+        launcher = int(text)
+    except ValueError:
+        return None
+    try:
+        ulong = ctypes.c_ulong
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, ulong(signal.SIGTERM),
+                                                ulong(0), ulong(0), ulong(0))
+    except (OSError, AttributeError):
+        pass
+
+    def watch() -> None:
+        while os.getppid() == launcher:
+            time.sleep(period)
+        log.error("the launcher (pid %d) is gone: stopping, the rig made safe first", launcher)
+        begin("launcher gone")
+
+    threading.Thread(target=watch, name="launcher-watch", daemon=True).start()
+    return launcher
 
 
 class Deadlines:

@@ -46,7 +46,7 @@ import numpy as np
 import zenoh
 
 from rthm import messages
-from rthm.bus import SERVICE_NAMES, ZenohSettings, settings_from_dict
+from rthm.bus import LAUNCHER_ENV, SERVICE_NAMES, ZenohSettings, settings_from_dict
 from rthm.config import Config, ConfigError, to_toml
 from rthm.rig.hardware import (
     VIRTUAL,
@@ -211,8 +211,17 @@ def _service_file(
     return path
 
 
-def _raise_exit(signum: int, frame: Any) -> None:
-    raise SystemExit(128 + signum)
+class Interrupted(Exception):
+    """The launcher was told to stop (SIGINT, SIGTERM): the test ends, the rig made safe."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+LAUNCHER_TOKEN = "launcher"
+"""``rthm/<rig>/launcher/<host>``: the liveliness token of each host's launcher (not under
+``health/``: a launcher is not one of the deployment's services)."""
 
 
 class Launcher:
@@ -239,6 +248,8 @@ class Launcher:
         self.stopped = threading.Event()
         self.latest: dict[str, dict[str, Any]] = {}
         self.control_seq = 0
+        self.orchestrator_seen = threading.Event()
+        self.orchestrator_gone = threading.Event()  # its launcher's token went away
         self.problem: str | None = None  # what ended the test early
         self.ended_at = math.nan  # rig time of that end
 
@@ -253,9 +264,12 @@ class Launcher:
         else:
             argv = ["-m", "rthm.cli", "service", name,
                     *(a for path in paths for a in ("--config", str(path)))]
+        # its own session, so that a Ctrl-C at the terminal reaches only this launcher, which
+        # stops the services in their safe order; bound to this launcher's life all the same
+        # (rthm.bus.bind_to_launcher: a SIGKILLed launcher leaves no service behind)
         self.procs[name] = subprocess.Popen(
             [sys.executable, *argv], stdout=err, stderr=subprocess.STDOUT,
-            start_new_session=True,
+            start_new_session=True, env={**os.environ, LAUNCHER_ENV: str(os.getpid())},
         )
 
     def _process_of(self, service: str) -> str | None:
@@ -315,6 +329,12 @@ class Launcher:
             elif name in self.alive:
                 self.alive.discard(name)
                 self.lost.append(name)
+
+    def _on_orchestrator(self, sample: Any) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.orchestrator_seen.set()
+        elif self.orchestrator_seen.is_set():
+            self.orchestrator_gone.set()
 
     def _on_stream(self, sample: Any) -> None:
         key = str(sample.key_expr)
@@ -389,10 +409,30 @@ class Launcher:
                 messages.STREAMS["control"].key(self.dep.rig),
                 congestion_control=zenoh.CongestionControl.BLOCK, express=True,
             )
+            # the other hosts' launchers end their services when this one goes
+            self._token = session.liveliness().declare_token(
+                f"rthm/{self.dep.rig}/{LAUNCHER_TOKEN}/{self.host.name}")
+            orchestrator_sub = None
+            if not self.orchestrating:
+                orchestrator_sub = session.liveliness().declare_subscriber(
+                    f"rthm/{self.dep.rig}/{LAUNCHER_TOKEN}/{self.dep.orchestrator}",
+                    self._on_orchestrator, history=True)
             epoch = time.monotonic() + self.startup
             if not self.orchestrating:
                 epoch = 0.0  # services here use only the sample times in the messages
-            previous = signal.signal(signal.SIGTERM, _raise_exit)  # SIGTERM runs `finally`
+            signals: list[int] = []
+
+            def on_signal(signum: int, frame: Any) -> None:
+                # the first ends the test; later ones never cut the clean-up short (an
+                # operator's repeated Ctrl-C must not leave services or an enabled motor)
+                signals.append(signum)
+                if len(signals) == 1:
+                    raise Interrupted(signum)
+                print(f"\nrthm launch: {signal.Signals(signum).name} again: still making the "
+                      "rig safe and stopping the services (a few seconds)", file=sys.stderr)
+
+            previous = {sig: signal.signal(sig, on_signal)
+                        for sig in (signal.SIGINT, signal.SIGTERM)}
             code = 1
             try:
                 for members in self.host.processes:
@@ -402,6 +442,11 @@ class Launcher:
                         for name in members])
                 code = self._orchestrate(control, epoch, duration) if self.orchestrating \
                     else self._follow()
+            except Interrupted as exc:
+                if self.orchestrating and self.problem is None:
+                    self.problem = f"interrupted by {exc} at the launcher"
+                    self.ended_at = time.monotonic() - epoch
+                raise
             finally:
                 if self.orchestrating and code != 0:
                     # on every way out but a normal stop, every host's actuation goes safe
@@ -419,9 +464,13 @@ class Launcher:
                         order.append(key)
                 self._terminate(order)
                 self._terminate([n for n in self.procs if n not in order])
-                signal.signal(signal.SIGTERM, previous)
+                for sig, handler in previous.items():
+                    signal.signal(sig, handler)
                 if self.status_line:
                     sys.stderr.write("\n")
+                if orchestrator_sub is not None:
+                    orchestrator_sub.undeclare()
+                self._token.undeclare()
                 token_sub.undeclare()
                 for sub in stream_subs:
                     sub.undeclare()
@@ -522,6 +571,10 @@ class Launcher:
 
     def _follow(self) -> int:
         while not self.stopped.is_set():
+            if self.orchestrator_gone.is_set():
+                print(f"rthm launch: the orchestrating launcher (host {self.dep.orchestrator}) "
+                      "is gone: stopping this host's services", file=sys.stderr)
+                return 1
             problem = self._dead()
             if problem:
                 print(f"rthm launch: {problem}", file=sys.stderr)
@@ -697,6 +750,7 @@ def cmd_launch(args: Any) -> int:
     if host in dep.hosts and "rig" in dep.hosts[host].services:
         check_ports(dep.hardware)
     out.mkdir(parents=True, exist_ok=True)
+    lock = _claim(out)  # before anything in the folder is moved: it may be a running test's
     old_log = out / "log"
     if old_log.exists() and any(old_log.glob("*.mcap")):
         # a rerun into the same folder keeps the previous raw log, once, as log.previous
@@ -706,8 +760,14 @@ def cmd_launch(args: Any) -> int:
         old_log.rename(previous)
         print(f"rthm launch: moved the previous raw log to {previous}", file=sys.stderr)
     launcher = Launcher(dep, host, config, out, startup=args.startup, service_settings=extra)
-    code = launcher.run(config.run.duration)
+    try:
+        code = launcher.run(config.run.duration)
+    except Interrupted as exc:
+        code = 128 + exc.signum
+        print(f"rthm launch: interrupted ({exc}): the rig was made safe and every service of "
+              "this host stopped", file=sys.stderr)
     if not launcher.orchestrating:
+        lock.close()
         return code
     if code != 0:
         return _report_incomplete(launcher, out, config, name, code, report=not args.no_report)
@@ -733,6 +793,30 @@ def cmd_launch(args: Any) -> int:
     if report is not None:
         print(f"report: {report}")
     return 0
+
+
+LOCK_FILE = ".launch.lock"
+
+
+def _claim(out: Path) -> Any:
+    """Hold ``out`` for this launch (an exclusive ``flock`` on a file in it, released when the
+    process ends, however it ends); ConfigError if another launch holds it."""
+    import fcntl
+
+    handle = (out / LOCK_FILE).open("a+")
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        handle.seek(0)
+        holder = handle.read().strip() or "?"
+        handle.close()
+        raise ConfigError(f"{out} is in use by another launch (pid {holder}); nothing in it was "
+                          "touched: give this one another --out") from None
+    handle.seek(0)
+    handle.truncate()
+    handle.write(f"{os.getpid()}\n")
+    handle.flush()
+    return handle
 
 
 def _report_incomplete(launcher: Launcher, out: Path, config: Config, name: str, code: int,

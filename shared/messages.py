@@ -272,8 +272,19 @@ class Inbox:
     """
 
     def __init__(self, stream: str, *, log_interval: float = 5.0, history: int = 0,
-                 clock: Callable[[], float] = time.monotonic, keep_older: bool = False) -> None:
+                 clock: Callable[[], float] = time.monotonic, keep_older: bool = False,
+                 now: Callable[[], float] | None = None, future: float = math.inf) -> None:
         self.stream = stream
+        # freshness judged here, not by the sender: a message dated more than ``future`` [s]
+        # ahead is refused and counted. ``now`` is the receiver's rig time where it has the
+        # rig clock; elsewhere "ahead" is against the sender's clock as this receiver has seen
+        # it run: the largest t − arrival of the messages taken so far (the least delayed
+        # one's), carried forward on ``clock``. Either way one message dated far ahead can
+        # no longer shadow every later one as the newest.
+        self._now = now
+        self._future = future
+        self._offset = -math.inf  # max of t − arrival over the messages taken
+        self.future = 0
         # history: keep a message whose t is older than the latest's too (the consumer judges
         # t itself: one message dated far ahead must not shadow every later one)
         self._keep_older = keep_older
@@ -319,6 +330,15 @@ class Inbox:
         itself, or calls :meth:`notify` if it could not."""
         with self._lock:  # the Condition's own lock (a Python-level __enter__ less)
             self.received += 1
+            ahead = self._ahead(msg["t"]) if self._future < math.inf else 0.0
+            if ahead > self._future:
+                self.future += 1
+                now = time.monotonic()
+                if now - self._last_log >= self._log_interval:
+                    self._last_log = now
+                    log.warning("refused a %s message dated %.3f s ahead (%d so far)",
+                                self.stream, ahead, self.future)
+                return
             seq = msg["seq"]
             if self._last_seq is not None and seq > self._last_seq + 1:
                 self.gaps += seq - self._last_seq - 1
@@ -336,6 +356,18 @@ class Inbox:
                 self._history.append((msg, self.received_at))
             if notify and self._waiting:
                 self._new.notify_all()
+
+    def _ahead(self, t: float) -> float:
+        """How far ``t`` is ahead of the receiver's idea of the sender's present [s]; taking
+        a message moves that idea forward (held lock)."""
+        if self._now is not None:
+            return t - self._now()
+        offset = t - self._clock()
+        if self._offset == -math.inf:
+            self._offset = offset
+        elif offset <= self._offset + self._future:
+            self._offset = max(self._offset, offset)
+        return offset - self._offset
 
     def notify(self) -> None:
         """Wake the waiters (after a ``notify=False`` store whose step was not taken)."""
@@ -378,7 +410,7 @@ class Inbox:
     def counters(self) -> dict[str, int]:
         with self._lock:
             return {"received": self.received, "bad": self.bad, "gaps": self.gaps,
-                    "stale": self.stale}
+                    "stale": self.stale, "future": self.future}
 
 
 def documentation() -> str:

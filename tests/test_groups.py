@@ -214,7 +214,8 @@ def test_in_a_group_a_state_runs_estimation_and_actuation_in_the_publishers_thre
     tension = initial_tension(cfg)
     values = {"x_us": rest_position(rig, tension, attached=True), "force_meas": tension,
               "theta_M": tension * rig.r / rig.k_s, "period": T}
-    s = ServiceSettings(rig="chain", epoch=time.monotonic())
+    # the states come faster than real time: dated up to 4 s ahead of the rig clock
+    s = ServiceSettings(rig="chain", epoch=time.monotonic(), future=10.0)
     est, act = EstimationService(s, cfg), ActuationService(s, cfg)
     bus = LocalBus()
     threads = serving([est, act], bus)

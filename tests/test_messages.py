@@ -64,6 +64,45 @@ def test_inbox_counts_gaps_and_ignores_older_samples() -> None:
     assert latest is not None and latest["t"] == 1.08
 
 
+def test_a_message_dated_ahead_of_the_receivers_rig_clock_is_refused_and_counted() -> None:
+    """The receiver judges freshness on its own clock: a foreign message dated 5 s ahead is
+    refused, so the real stream goes on being taken (before, one such message was the
+    newest t for 5 s and every real message after it was 'older')."""
+    now = [10.0]
+    inbox = messages.Inbox("motor_cmd", now=lambda: now[0], future=0.25, log_interval=1e9)
+    base = valid("motor_cmd")
+    inbox.put(msgpack.packb({**base, "seq": 0, "t": 9.98}))
+    inbox.put(msgpack.packb({**base, "seq": 1, "t": 15.0, "angle": 9.9}))  # the stranger
+    inbox.put(msgpack.packb({**base, "seq": 2, "t": 10.2}))  # inside the tolerance: taken
+    now[0] = 10.02
+    inbox.put(msgpack.packb({**base, "seq": 3, "t": 10.0}))  # older than the newest: stale
+    now[0] = 10.5
+    inbox.put(msgpack.packb({**base, "seq": 4, "t": 10.48}))
+    counters = inbox.counters()
+    assert counters["future"] == 1 and counters["stale"] == 1
+    latest = inbox.latest()
+    assert latest is not None and latest["t"] == 10.48 and latest["angle"] == base["angle"]
+
+
+def test_without_the_rig_clock_ahead_is_judged_against_the_senders_clock_as_seen() -> None:
+    """A host without the rig clock (the model host) judges t against the sender's clock
+    as it has seen it run: the largest t − arrival so far, carried forward on its own clock.
+    A message dated ahead of that is refused; latency that varies is not 'ahead'."""
+    arrival = [100.0]
+    inbox = messages.Inbox("predicted", clock=lambda: arrival[0], future=0.25,
+                           log_interval=1e9)
+    base = valid("predicted")
+    for k in range(50):  # the sender's t runs with the receiver's clock, 20-80 ms late
+        arrival[0] = 100.0 + 0.02 * k + (0.06 if k % 7 == 0 else 0.0)
+        inbox.put(msgpack.packb({**base, "seq": k, "t": 3.0 + 0.02 * k}))
+    assert inbox.counters()["future"] == 0
+    arrival[0] += 0.001
+    inbox.put(msgpack.packb({**base, "seq": 50, "t": 3.0 + 0.02 * 49 + 5.0}))  # 5 s ahead
+    assert inbox.counters()["future"] == 1
+    latest = inbox.latest()
+    assert latest is not None and latest["t"] == pytest.approx(3.98)
+
+
 def test_message_docs_are_in_sync() -> None:
     documented = (ROOT / "docs" / "messages.md").read_text()
     assert documented == messages.documentation() + "\n", "run `make docs` to regenerate"

@@ -41,7 +41,7 @@ def test_a_bad_service_config_is_one_line_and_nonzero(tmp_path: Path) -> None:
     done = run_service("actuation", path)
     assert done.returncode == 2
     lines = done.stderr.strip().splitlines()
-    assert len(lines) == 1 and "service.staleness must be > 0" in lines[0]
+    assert len(lines) == 1 and "service.staleness must be in (0, 10] s" in lines[0]
 
 
 def test_an_unknown_key_in_a_service_config_is_named(tmp_path: Path) -> None:
@@ -102,10 +102,10 @@ def test_launch_names_a_service_that_never_appears(tmp_path: Path) -> None:
     assert "never appeared: substructure" in done.stderr
 
 
-def test_a_second_signal_to_the_actuation_still_ends_with_a_disable(tmp_path: Path) -> None:
-    """SIGTERM starts the safe hold (0.5 s of minimum tension, then disable); a second SIGTERM
-    during that hold forces the process out at once, but its last motor command is a
-    disable, published before it goes."""
+def test_more_signals_never_cut_the_actuations_safe_hold_short(tmp_path: Path) -> None:
+    """SIGTERM starts the safe hold (0.5 s of minimum tension, then disable); a second and a
+    third signal during that hold (an operator's repeated Ctrl-C) do not cut it short: the
+    hold runs to its end, the last motor command is the disable, and the process exits 0."""
     import threading
 
     import zenoh
@@ -154,6 +154,7 @@ def test_a_second_signal_to_the_actuation_still_ends_with_a_disable(tmp_path: Pa
             assert commands[-1]["enabled"]
             sent = time.monotonic()
             proc.send_signal(signal.SIGTERM)
+            proc.send_signal(signal.SIGINT)
             code = proc.wait(timeout=10)
             took = time.monotonic() - sent
             time.sleep(0.3)  # the last message's way here
@@ -165,8 +166,10 @@ def test_a_second_signal_to_the_actuation_still_ends_with_a_disable(tmp_path: Pa
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    assert code == 128 + signal.SIGTERM
-    assert took < 0.4  # not the rest of the hold
+    assert code == 0, proc.stderr.read()
+    assert 0.25 < took < 3.0  # the rest of the 0.5 s hold, not an exit at once
+    held = [c for c in commands if c["state"] == "stopped" and c["enabled"]]
+    assert held and held[-1]["t"] - held[0]["t"] >= 0.3  # minimum tension held to the end
     assert commands[-1]["enabled"] is False
     assert commands[-1]["state"] == "stopped"
 

@@ -335,3 +335,51 @@ def test_an_estop_is_never_lost_to_a_later_command_or_a_message_from_the_future(
     clock.now = EPOCH + T
     act._step()
     assert act.state == "safe" and act.reason == "estop"
+
+
+def test_the_rig_service_refuses_commands_beyond_its_limits_or_times_and_keeps_going() -> None:
+    """The lowest layer checks what reaches it, whoever sent it: a target beyond the soft
+    limits, one dated 5 s or 1e9 s ahead (before, a 1e9 crashed the virtual rig's process),
+    one dated older than the watchdog. Each is refused and counted, the drive keeps its
+    last target, and the next good command is applied."""
+    from rthm.services.rig import RigService
+
+    clock = VirtualClock(EPOCH)
+    settings = ServiceSettings(rig="limits", epoch=EPOCH)
+    rig = RigService(settings, case(), monotonic=clock)
+    rig.attach(FakeSession(clock))
+    rig.setup()
+    theta0 = rig.backend.rig.state.theta_M  # type: ignore[attr-defined]
+
+    def command(seq: int, t: float, angle: float, state: str = "running") -> None:
+        rig.commands.put_message(messages.message(
+            "motor_cmd", seq=seq, t=t, angle=angle, enabled=True, state=state, force_ref=2.0,
+            force_ff=2.0))
+        rig._apply_command()
+
+    clock.now = EPOCH + 0.01
+    command(0, 0.0, theta0, state="armed")
+    assert rig.enabled
+    clock.now = EPOCH + 0.03
+    command(1, 0.02, 50.0)  # beyond angle_max = 4π
+    clock.now = EPOCH + 0.05
+    command(2, 5.0, theta0 + 0.1)  # dated ahead of the rig clock
+    command(3, 1e9, theta0 + 0.1)
+    queued = list(rig.backend.rig._commands)  # type: ignore[attr-defined]
+    assert [angle for _, angle in queued] == [theta0]
+    clock.now = EPOCH + 0.07
+    command(4, 0.06, theta0 + 0.01)  # a good one: applied
+    assert rig.backend.rig._commands[-1][1] == theta0 + 0.01  # type: ignore[attr-defined]
+    assert rig.counters["refused_beyond_limits"] == 1
+    assert rig.commands.counters()["future"] == 2
+    assert rig.enabled and math.isfinite(rig.cmd_delay) and abs(rig.cmd_delay) < 0.1
+    # the first command a rig sees, dated long ago (a replay): refused, never enables
+    late = RigService(settings, case(), monotonic=clock)
+    late.attach(FakeSession(clock))
+    late.setup()
+    clock.now = EPOCH + 20.0
+    late.commands.put_message(messages.message(
+        "motor_cmd", seq=0, t=1.0, angle=theta0, enabled=True, state="armed", force_ref=2.0,
+        force_ff=2.0))
+    late._apply_command()
+    assert not late.enabled and late.counters["refused_too_old"] == 1
