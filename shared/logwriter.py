@@ -296,6 +296,11 @@ class LogWriter:
         if self._error is not None:
             raise self._error
 
+    @property
+    def error(self) -> BaseException | None:
+        """What stopped the writer thread (a full disk, a write error), or None."""
+        return self._error
+
     def __enter__(self) -> LogWriter:
         return self
 

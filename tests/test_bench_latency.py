@@ -86,7 +86,7 @@ def _json_has_finite_percentiles_and_the_documented_structure(quick: dict[str, A
     for part in ("raw_patch", "raw_parse"):
         _check_percentiles(hop["codec_in_run"][part])
     assert hop["ratio"]["p50"] == pytest.approx(hop["rthm"]["p50"] / hop["raw"]["p50"])
-    assert set(hop["inbox"]) == {"received", "bad", "gaps", "stale"}
+    assert set(hop["inbox"]) == {"received", "bad", "gaps", "stale", "future"}
 
     loops = figures["loop"]
     assert [(lp["rate"], lp["layout"], lp["priority"]) for lp in loops] == [

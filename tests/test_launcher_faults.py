@@ -179,3 +179,43 @@ def test_the_other_hosts_launcher_ends_its_services_when_the_orchestrator_goes(
                 p.kill()
     assert model.returncode != 0
     assert "orchestrating launcher (host rig) is gone" in err or "disappeared" in err, err
+
+
+def test_a_full_disk_stops_the_test_names_the_cause_and_reports_what_was_logged(
+        tmp_path: Path) -> None:
+    """The log directory on a 1 MiB tmpfs fills up mid-test: the logger exits naming the
+    cause, the launcher e-stops within a second of the last message logged, and the report of
+    the data up to then is written (the folder itself is on another file system), marked
+    incomplete."""
+    import json
+
+    out = tmp_path / "run"
+    log_dir = out / "log"
+    log_dir.mkdir(parents=True)
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(log_dir)],
+                             capture_output=True, text=True)
+    if mounted.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {mounted.stderr.strip()}")
+    try:
+        proc = launch(deployment(tmp_path, free_port()), out, 90.0)
+        try:
+            _, stderr = proc.communicate(timeout=150)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        from rthm.launch import read_valid
+
+        streams, _ = read_valid(sorted(log_dir.glob("run_*.mcap")))  # unfinished: recovered
+        last_logged = max(float(streams[s]["t"].max()) for s in ("sense", "state", "motor_cmd"))
+    finally:
+        subprocess.run(["umount", "-l", str(log_dir)], check=False)
+    assert proc.returncode != 0
+    assert "logger" in stderr and "No space left on device" in stderr, stderr
+    kpis = json.loads((out / "kpis.json").read_text())
+    ended = kpis["ended"]
+    assert "logger" in ended["cause"]
+    print(f"disk full: last message logged at rig time {last_logged:.2f} s, e-stop at "
+          f"{ended['t']:.2f} s")
+    assert 2.0 < last_logged < 80.0
+    assert 0.0 <= ended["t"] - last_logged <= 1.0
+    assert (out / "report.html").exists()
