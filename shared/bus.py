@@ -53,9 +53,25 @@ class ZenohSettings:
     connect: tuple[str, ...] = ()
     lease: float = 1.0
     connect_timeout: float = 5.0
+    # mutual TLS (rthm.security): the lab CA and this session's certificate and key; empty:
+    # plain TCP (the loopback default)
+    tls_ca: str = ""
+    tls_cert: str = ""
+    tls_key: str = ""
 
-    def zenoh_config(self) -> zenoh.Config:
+    def zenoh_config(self, *, access_control: dict[str, Any] | None = None) -> zenoh.Config:
+        """The session's configuration; ``access_control`` (a router's policy,
+        :func:`rthm.security.access_policy`) is enforced on every message crossing it."""
         c = zenoh.Config()
+        if self.tls_cert:
+            c.insert_json5("transport/link/tls", json.dumps({
+                "root_ca_certificate": self.tls_ca,
+                "listen_certificate": self.tls_cert, "listen_private_key": self.tls_key,
+                "connect_certificate": self.tls_cert, "connect_private_key": self.tls_key,
+                "enable_mtls": True, "verify_name_on_connect": True,
+            }))
+        if access_control is not None:
+            c.insert_json5("access_control", json.dumps(access_control))
         c.insert_json5("mode", json.dumps(self.mode))
         c.insert_json5("scouting/multicast/enabled", "false")
         c.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
@@ -128,12 +144,19 @@ def settings_from_dict(data: dict[str, Any]) -> ServiceSettings:
                f"zenoh.{key} must be a number of seconds (got {value!r})")
     _check(isinstance(z.get("mode", "peer"), str), f"zenoh.mode must be a string (got "
            f"{z.get('mode')!r})")
+    tls = {key: z.get(key, "") for key in ("tls_ca", "tls_cert", "tls_key")}
+    for key, value in tls.items():
+        _check(isinstance(value, str), f"zenoh.{key} must be a file path (got {value!r})")
+        _check(not value or Path(value).is_file(), f"zenoh.{key}: no such file {value}")
+    _check(all(tls.values()) or not any(tls.values()),
+           "zenoh.tls_ca, tls_cert and tls_key go together (mutual TLS)")
     zs = ZenohSettings(
         mode=z.get("mode", "peer"),
         listen=tuple(z.get("listen", ())),
         connect=tuple(z.get("connect", ())),
         lease=float(z.get("lease", 1.0)),
         connect_timeout=float(z.get("connect_timeout", 5.0)),
+        **tls,
     )
     _check(zs.mode in ("peer", "client", "router"), f"zenoh.mode must be peer, client or "
            f"router (got {zs.mode!r})")

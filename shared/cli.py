@@ -332,7 +332,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--write", help="write the reference to this file")
     sp.set_defaults(func=cmd_messages)
 
-    from rthm import delayproxy, replay, rigcheck
+    from rthm import delayproxy, replay, rigcheck, security
     from rthm.identify_cli import add_parser as add_identify_parser
     from rthm.logtools import add_parser as add_log_parsers
     from rthm.rig import emulated, faulhaber_emulator, frontend_emulator
@@ -345,6 +345,7 @@ def build_parser() -> argparse.ArgumentParser:
     faulhaber_emulator.add_parser(sub)
     frontend_emulator.add_parser(sub)
     emulated.add_parser(sub)
+    security.add_parser(sub)
 
     sp = sub.add_parser("bench", help="benchmarks that print figures")
     sp.add_argument("what", choices=("mil", "latency"))

@@ -55,6 +55,7 @@ from rthm.rig.hardware import (
     hardware_from_dict,
     require_ports,
 )
+from rthm.security import access_policy, check_folder
 
 
 @dataclass(frozen=True)
@@ -85,6 +86,28 @@ class Deployment:
     settings: dict[str, dict[str, Any]] = field(default_factory=dict)
     # [hardware]: the rig backend the rig service runs (no table: the virtual rig)
     hardware: HardwareConfig = VIRTUAL
+    # [security]: the folder of `rthm certs` (mutual TLS on every link), and whether the
+    # router enforces the generated access policy; None: plain TCP (the loopback default)
+    certs: Path | None = None
+    acl: bool = True
+
+    def process_of(self, service: str) -> str:
+        """The name of the process (its identity) that runs ``service``."""
+        for host in self.hosts.values():
+            for members in host.processes:
+                if service in members:
+                    return "+".join(members)
+        raise KeyError(service)
+
+    def processes(self) -> list[str]:
+        return ["+".join(m) for h in self.hosts.values() for m in h.processes]
+
+    def tls(self, role: str) -> dict[str, str]:
+        """The [zenoh] TLS keys of a session of ``role`` (empty without security)."""
+        if self.certs is None:
+            return {}
+        return {"tls_ca": str(self.certs / "ca.pem"), "tls_cert": str(self.certs / f"{role}.pem"),
+                "tls_key": str(self.certs / f"{role}.key")}
 
     def all_services(self) -> list[str]:
         return [s for h in self.hosts.values() for s in h.services]
@@ -150,11 +173,43 @@ def load_deployment(path: Path, hardware: dict[str, Any] | None = None) -> Deplo
         hardware_config = hardware_from_dict(table, base=path.parent)
         if hardware_config.backend == "serial":
             require_ports(hardware_config)
+    hub = z.get("hub", "tcp/127.0.0.1:7447")
+    router = z.get("router", False)
+    if not isinstance(router, bool):
+        raise ConfigError(f"zenoh.router must be true or false (got {router!r})")
+    security = data.get("security")
+    certs, acl = None, True
+    if security is not None:
+        if not isinstance(security, dict) or set(security) - {"certs", "acl"}:
+            raise ConfigError(f"{path}: [security] takes certs = \"FOLDER\" and acl = true/false "
+                              f"(got {security!r})")
+        folder, acl = security.get("certs"), security.get("acl", True)
+        if not isinstance(folder, str) or not folder:
+            raise ConfigError("security.certs must be the folder `rthm certs` wrote")
+        if not isinstance(acl, bool):
+            raise ConfigError(f"security.acl must be true or false (got {acl!r})")
+        certs = (path.parent / folder).resolve()
+        if not (isinstance(hub, str) and hub.startswith("tls/")):
+            raise ConfigError(f"with [security], zenoh.hub must be a tls/ endpoint (got {hub!r})")
+        if not router or mode != "client":
+            raise ConfigError("with [security], the orchestrator's launcher must be the router "
+                              "(zenoh.router = true) and the services its clients (zenoh.mode = "
+                              "\"client\"): the router is where the access policy is enforced")
+        for name, host in hosts.items():
+            if host.connect is not None and not host.connect.startswith("tls/"):
+                raise ConfigError(f"with [security], hosts.{name}.connect must be a tls/ "
+                                  f"endpoint (got {host.connect!r})")
+    lease = z.get("lease", 1.0)
+    if isinstance(lease, bool) or not isinstance(lease, int | float) or not 0 < lease <= 60:
+        raise ConfigError(f"zenoh.lease must be a number of seconds in (0, 60] (got {lease!r})")
+    if not isinstance(hub, str) or "/" not in hub:
+        raise ConfigError(f"zenoh.hub must be an endpoint such as \"tcp/127.0.0.1:7447\" "
+                          f"(got {hub!r})")
     return Deployment(
         rig=str(dep.get("rig", "lab")), orchestrator=orchestrator, mode=mode,
-        hub=str(z.get("hub", "tcp/127.0.0.1:7447")), router=bool(z.get("router", False)),
-        hosts=hosts, lease=float(z.get("lease", 1.0)),
+        hub=hub, router=router, hosts=hosts, lease=float(lease),
         settings={k: dict(v) for k, v in settings.items()}, hardware=hardware_config,
+        certs=certs, acl=acl,
     )
 
 
@@ -200,6 +255,7 @@ def _service_file(
         "connect": [host.connect or dep.hub],
         "listen": [host.listen] if dep.mode == "peer" else [],
         "lease": dep.lease,
+        **dep.tls(dep.process_of(name)),
     }
     tables: dict[str, Any] = {"service": service, "zenoh": zen}
     if name == "rig" and dep.hardware != VIRTUAL:
@@ -236,6 +292,9 @@ class Launcher:
             raise ConfigError(f"--host {host!r} is not in the deployment "
                               f"(hosts: {', '.join(dep.hosts)})")
         self.dep, self.host, self.config, self.out = dep, dep.hosts[host], config, out
+        if dep.certs is not None:  # this host's identities, before anything starts
+            check_folder(dep.certs, ["+".join(m) for m in self.host.processes]
+                         + ["router" if host == dep.orchestrator else "launcher"])
         self.orchestrating = host == dep.orchestrator
         self.startup = startup
         self.extra = service_settings or {}
@@ -308,15 +367,20 @@ class Launcher:
 
     # -- zenoh -----------------------------------------------------------------------------
     def _session(self) -> Any:
+        dep = self.dep
+        policy = None
         if self.orchestrating:
-            zs = ZenohSettings(mode="router" if self.dep.router else "peer",
-                               listen=(self.dep.hub,), lease=self.dep.lease)
+            zs = ZenohSettings(mode="router" if dep.router else "peer",
+                               listen=(dep.hub,), lease=dep.lease, **dep.tls("router"))
+            if dep.certs is not None and dep.acl:
+                policy = access_policy(dep.rig, dep.processes(), dep.hosts)
         else:
-            zs = ZenohSettings(mode=self.dep.mode, connect=(self.host.connect or self.dep.hub,),
-                               lease=self.dep.lease,
-                               listen=(self.host.listen,) if self.dep.mode == "peer" else ())
+            zs = ZenohSettings(mode=dep.mode, connect=(self.host.connect or dep.hub,),
+                               lease=dep.lease,
+                               listen=(self.host.listen,) if dep.mode == "peer" else (),
+                               **dep.tls("launcher"))
         try:
-            return zenoh.open(zs.zenoh_config())
+            return zenoh.open(zs.zenoh_config(access_control=policy))
         except Exception as exc:
             where = self.dep.hub if self.orchestrating else self.host.connect or self.dep.hub
             raise ConfigError(f"cannot open Zenoh at {where}: {exc}") from None
