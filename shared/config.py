@@ -16,6 +16,7 @@ import dataclasses
 import difflib
 import math
 import tomllib
+import types
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -253,6 +254,49 @@ SECTIONS: dict[str, type] = {
     "substructure": SubstructureConfig,
     "load": LoadConfig,
 }
+
+
+_BOUNDS: dict[str, tuple[float | None, float]] = {
+    # upper bounds (and lower ones where the key had none) for keys whose physics gives no
+    # sharp limit: far beyond any bench of this kind, they only refuse nonsense (a load of
+    # 9.2e18 N, a wire of 1e300 N/m) before it reaches the physics or a motor
+    "run.seed": (None, 2.0**63 - 1),
+    "rig.m_P": (None, 1e3), "rig.k_P": (None, 1e6), "rig.k_s": (None, 1e4), "rig.r": (None, 1.0),
+    "rig.J_w": (None, 10.0), "rig.k_wire": (None, 1e8), "rig.c_wire": (None, 1e5),
+    "rig.friction_coulomb": (None, 100.0), "rig.friction_viscous": (None, 100.0),
+    "rig.motor_speed_max": (None, 1e3), "rig.motor_torque_max": (None, 1e4),
+    "rig.motor_resolution": (None, 1.0), "rig.encoder_ppr": (None, 1e7),
+    "rig.encoder_ratio": (None, 1e3), "rig.us_noise": (None, 1.0),
+    "rig.force_cal_a": (-1e5, 1e5), "rig.force_cal_b": (-1e5, 1e5),
+    "rig.bridge_noise": (None, 10.0),
+    "observer.force_cutoff": (None, 1e3), "observer.bias_gain": (None, 1e3),
+    "observer.us_gate": (None, 10.0),
+    "controller.kp": (None, 100.0), "controller.ki": (None, 1e4), "controller.kd": (None, 100.0),
+    "controller.derivative_tau": (None, 10.0), "controller.pid_limit": (None, 100.0),
+    "controller.force_min": (None, 1e3), "controller.force_max": (None, 1e3),
+    "controller.rate_max": (None, 1e3),
+    "substructure.m_N": (None, 1e12), "substructure.f0_N": (None, 100.0),
+    "substructure.g": (None, 100.0), "substructure.scale": (None, 1e3),
+    "load.offset": (-1e12, 1e12), "load.amplitude": (-1e12, 1e12), "load.t0": (None, 1e6),
+    "load.frequency": (None, 1e3), "load.f_start": (None, 1e3), "load.f_end": (None, 1e3),
+    "load.hs": (None, 1e12), "load.tp": (None, 1e4),
+}
+
+
+def _bound(sections: Mapping[str, type]) -> None:
+    for section, cls in sections.items():
+        for f in fields(cls):
+            key = f"{section}.{f.name}"
+            if key in _BOUNDS:
+                lo, hi = _BOUNDS[key]
+                meta = dict(f.metadata)
+                meta["hi"] = hi
+                if lo is not None and meta.get("lo") is None:
+                    meta["lo"] = lo
+                f.metadata = types.MappingProxyType(meta)
+
+
+_bound(SECTIONS)
 
 
 @dataclass(frozen=True)
@@ -570,6 +614,17 @@ def _check_reference(c: Config) -> None:
         scale = FroudeScale(s.scale)
         # at rest F_N = m_N g + F_ext (full scale) holds the physical mass; in model scale:
         tension = float(scale.force_to_model(s.m_N * s.g + scale.force(c.load.offset)))
+        ld = c.load
+        swing = abs(ld.amplitude) if ld.kind in ("step", "sine", "chirp") else \
+            ld.hs if ld.kind == "jonswap" else 0.0
+        peak = float(scale.force_to_model(s.m_N * s.g + scale.force(abs(ld.offset) + swing)))
+        if peak > ctl.force_max:
+            raise ConfigError(
+                f"the load holds the numerical mass at up to {peak:.4g} N (model scale: "
+                f"substructure.m_N·g + |load.offset| + its swing), above controller.force_max "
+                f"= {ctl.force_max:g} N: the rig could not apply even the static response; "
+                f"lower the load or raise controller.force_max"
+            )
         if tension < ctl.force_min:
             raise ConfigError(
                 f"the initial wire tension substructure.m_N·substructure.g + load.offset = "

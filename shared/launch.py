@@ -113,6 +113,14 @@ class Deployment:
         return [s for h in self.hosts.values() for s in h.services]
 
 
+_ENDPOINT = re.compile(r"(tcp|tls|udp|quic|ws|unixsock-stream)/[^\s/]\S*")
+
+
+def _is_endpoint(value: Any) -> bool:
+    """A Zenoh locator: ``PROTOCOL/ADDRESS`` (``tcp/127.0.0.1:7447``)."""
+    return isinstance(value, str) and _ENDPOINT.fullmatch(value) is not None
+
+
 def load_deployment(path: Path, hardware: dict[str, Any] | None = None) -> Deployment:
     """A deployment file, checked whole; ``hardware`` overrides keys of its ``[hardware]``
     table (``rthm launch --set-hardware``)."""
@@ -122,10 +130,41 @@ def load_deployment(path: Path, hardware: dict[str, Any] | None = None) -> Deplo
         raise ConfigError(f"no such deployment file: {path}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    known = {"deployment": {"rig", "orchestrator"},
+             "zenoh": {"mode", "hub", "router", "lease"}}
+    for top in data:
+        if top not in (*known, "hosts", "settings", "hardware", "security"):
+            raise ConfigError(f"{path}: unknown table [{top}] (known: deployment, zenoh, "
+                              "hosts, settings, hardware, security)")
+    for top, keys in known.items():
+        if not isinstance(data.get(top, {}), dict):
+            raise ConfigError(f"{path}: [{top}] must be a table")
+        for key in data.get(top, {}):
+            if key not in keys:
+                raise ConfigError(f"{path}: unknown key {top}.{key} (known: "
+                                  f"{', '.join(sorted(keys))})")
     dep = data.get("deployment", {})
     z = data.get("zenoh", {})
+    rig = dep.get("rig", "lab")
+    if not isinstance(rig, str) or not re.fullmatch(r"[A-Za-z0-9_-]+", rig):
+        raise ConfigError(f"deployment.rig must be a plain name (letters, digits, _ and -; it "
+                          f"is part of every key expression) (got {rig!r})")
+    if not isinstance(data.get("hosts", {}), dict):
+        raise ConfigError(f"{path}: hosts must be tables [hosts.NAME]")
     hosts: dict[str, Host] = {}
     for name, h in data.get("hosts", {}).items():
+        if not isinstance(h, dict):
+            raise ConfigError(f"{path}: hosts.{name} must be a table")
+        if not re.fullmatch(r"[A-Za-z0-9_-]+", name):
+            raise ConfigError(f"{path}: host name {name!r} must be a plain name")
+        for key in h:
+            if key not in ("services", "listen", "connect"):
+                raise ConfigError(f"{path}: unknown key hosts.{name}.{key} (known: services, "
+                                  "listen, connect)")
+        listen = h.get("listen", "tcp/127.0.0.1:0")
+        if not _is_endpoint(listen):
+            raise ConfigError(f"hosts.{name}.listen must be an endpoint string such as "
+                              f"\"tcp/127.0.0.1:0\" (got {listen!r})")
         entries = h.get("services", ())
         if not isinstance(entries, list | tuple) or not all(isinstance(e, str) for e in entries):
             raise ConfigError(f"hosts.{name}.services must be a list of service names "
@@ -138,11 +177,10 @@ def load_deployment(path: Path, hardware: dict[str, Any] | None = None) -> Deplo
                                   f"(known: {', '.join(SERVICE_NAMES)}; join several into "
                                   f"one process with +)")
         connect = h.get("connect")
-        if connect is not None and not (isinstance(connect, str) and connect):
+        if connect is not None and not _is_endpoint(connect):
             raise ConfigError(f"hosts.{name}.connect must be an endpoint string such as "
                               f"\"tcp/127.0.0.1:7448\" (got {connect!r})")
-        hosts[name] = Host(name, services, str(h.get("listen", "tcp/127.0.0.1:0")), connect,
-                           processes)
+        hosts[name] = Host(name, services, listen, connect, processes)
     if not hosts:
         raise ConfigError(f"{path}: no [hosts.NAME] table")
     everything = [s for h in hosts.values() for s in h.services]
@@ -150,10 +188,10 @@ def load_deployment(path: Path, hardware: dict[str, Any] | None = None) -> Deplo
         if everything.count(s) != 1:
             raise ConfigError(f"{path}: service {s!r} must run on exactly one host "
                               f"(found {everything.count(s)})")
-    orchestrator = str(dep.get("orchestrator", next(iter(hosts))))
-    if orchestrator not in hosts:
+    orchestrator = dep.get("orchestrator", next(iter(hosts)))
+    if not isinstance(orchestrator, str) or orchestrator not in hosts:
         raise ConfigError(f"deployment.orchestrator {orchestrator!r} is not a host")
-    mode = str(z.get("mode", "peer"))
+    mode = z.get("mode", "peer")
     if mode not in ("peer", "client"):
         raise ConfigError(f"zenoh.mode must be peer or client (got {mode!r})")
     settings = data.get("settings", {})
@@ -202,11 +240,11 @@ def load_deployment(path: Path, hardware: dict[str, Any] | None = None) -> Deplo
     lease = z.get("lease", 1.0)
     if isinstance(lease, bool) or not isinstance(lease, int | float) or not 0 < lease <= 60:
         raise ConfigError(f"zenoh.lease must be a number of seconds in (0, 60] (got {lease!r})")
-    if not isinstance(hub, str) or "/" not in hub:
+    if not _is_endpoint(hub):
         raise ConfigError(f"zenoh.hub must be an endpoint such as \"tcp/127.0.0.1:7447\" "
                           f"(got {hub!r})")
     return Deployment(
-        rig=str(dep.get("rig", "lab")), orchestrator=orchestrator, mode=mode,
+        rig=rig, orchestrator=orchestrator, mode=mode,
         hub=hub, router=router, hosts=hosts, lease=float(lease),
         settings={k: dict(v) for k, v in settings.items()}, hardware=hardware_config,
         certs=certs, acl=acl,

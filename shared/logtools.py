@@ -45,6 +45,7 @@ from typing import IO, Any
 
 import msgpack
 import numpy as np
+import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
@@ -117,10 +118,13 @@ def _reading(path: Path) -> Iterator[IO[bytes]]:
     with open(path, "rb") as f:
         try:
             yield f
-        except (McapError, struct.error, EOFError, ValueError, KeyError) as exc:
+        except (McapError, struct.error, EOFError, ValueError, KeyError, IndexError,
+                zstandard.ZstdError, UnicodeDecodeError, OverflowError, MemoryError,
+                RuntimeError) as exc:  # lz4 raises RuntimeError
             if isinstance(exc, ConfigError):
                 raise
-            raise ConfigError(f"log file {path} is corrupt: {exc}") from exc
+            raise ConfigError(f"log file {path} is corrupt ({type(exc).__name__}: {exc}); "
+                              f"`rthm log recover {path}` keeps what is readable") from None
 
 
 def _decode(data: bytes) -> Any:
