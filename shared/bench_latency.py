@@ -617,7 +617,7 @@ def _loop_sensing(spec: dict[str, Any]) -> Service:
                     self.go_at = t
                 if self.armed_at is None:
                     if self.commands.received and t - self.last_arm >= 0.2:
-                        self.publish("control", t, command="arm")
+                        self.publish("control", t, command="arm", source="bench", run="")
                         self.last_arm = t
                 elif self.go_at is not None and \
                         t - max(self.armed_at, self.go_at) >= float(spec["settle"]):

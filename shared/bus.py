@@ -98,6 +98,9 @@ class ServiceSettings:
     safe_hold: float = 0.5  # actuation: hold pretension this long before disabling [s]
     # a message dated more than this ahead of the receiver's rig clock is refused [s]
     future: float = 0.25
+    # the run id of the orchestrating launcher (on its host): an arm or start of another run
+    # is refused; "" takes any (a host without the orchestrator)
+    run: str = ""
     stream_period: float = 0.004  # virtual rig: raw frame period [s]
     actuator_delay: float = -1.0  # estimation: h_act [s]; < 0 takes predictor.horizon
     fixed_horizon: bool = False  # estimation: predictor.fixed_latency, not the measured one
@@ -299,6 +302,7 @@ class Service:
         self._finished = False  # loop_once said stop
         self.crashed = False  # a step run by another member's thread raised
         self.control_wakes: messages.Inbox | None = None  # whose waiters a command wakes
+        self.stopped_by = ""  # the source of the stop or estop this service took
 
     # -- wiring ----------------------------------------------------------------------------
     def key(self, stream: str) -> str:
@@ -384,6 +388,7 @@ class Service:
             "service": self.name, "state": self.state, "pid": os.getpid(),
             "uptime": time.monotonic() - self.started_at, "counters": dict(self.counters),
             "inboxes": {k: v.counters() for k, v in self.inboxes.items()},
+            "control": self.control.counters(), "stopped_by": self.stopped_by,
         }
         body.update(self.status())
         return msgpack.packb(body, use_bin_type=True, default=str)
@@ -409,8 +414,22 @@ class Service:
             self.control_wakes.notify()  # a loop asleep in wait() sees the command at once
 
     def poll_control(self) -> None:
+        """Every command since the last step, in order. An arm or start must be of this run
+        (a late launcher's, a foreign client's is refused and counted); a stop or an estop
+        counts whoever sent it, and its source is logged."""
         for msg, _ in self.control.drain():
-            self.on_control(msg["command"])
+            command, source = msg["command"], msg["source"]
+            run = self.settings.run
+            if command in ("arm", "start") and run and msg["run"] != run:
+                self.counters["control_refused"] = self.counters.get("control_refused", 0) + 1
+                log.warning("%s: refused %s from %s for run %r (this is run %r)", self.name,
+                            command, source, msg["run"], self.settings.run)
+                continue
+            if command in ("stop", "estop"):
+                self.stopped_by = source
+                if command == "estop":
+                    log.warning("%s: e-stop from %s", self.name, source)
+            self.on_control(command)
 
     def run(self) -> int:
         """Open the session, serve until stopped, shut down safely. Returns the exit code."""

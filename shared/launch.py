@@ -251,7 +251,7 @@ def load_deployment(path: Path, hardware: dict[str, Any] | None = None) -> Deplo
     )
 
 
-LAUNCHER_KEYS = ("rig", "epoch", "out")
+LAUNCHER_KEYS = ("rig", "epoch", "out", "run")
 """Service settings the launcher sets itself (from the deployment and its clock)."""
 CONFIG_WAIT = 5.0  # s a service may take to answer its configuration query, token seen
 CAUSE_WAIT = 2.0  # s the launcher waits, after the actuation went safe, for a dying service
@@ -284,10 +284,10 @@ def service_settings(dep: Deployment, overrides: dict[str, dict[str, Any]]
 
 def _service_file(
     out: Path, name: str, dep: Deployment, host: Host, config: Config, epoch: float,
-    extra: dict[str, Any],
+    extra: dict[str, Any], run: str = "",
 ) -> Path:
-    service = {"rig": dep.rig, "epoch": epoch, "out": str(out), **extra.get("*", {}),
-               **extra.get(name, {})}
+    service = {"rig": dep.rig, "epoch": epoch, "out": str(out), "run": run,
+               **extra.get("*", {}), **extra.get(name, {})}
     zen = {
         "mode": dep.mode,
         "connect": [host.connect or dep.hub],
@@ -345,6 +345,10 @@ class Launcher:
         self.stopped = threading.Event()
         self.latest: dict[str, dict[str, Any]] = {}
         self.control_seq = 0
+        # the run's id: the services of this host refuse an arm or start of another run
+        self.run_id = f"{int(time.time())}-{os.getpid()}"
+        self.source = f"orchestrator@{host}" if host == dep.orchestrator else f"launcher@{host}"
+        self.foreign_stop: str | None = None  # a stop or estop someone else sent
         self.orchestrator_seen = threading.Event()
         self.orchestrator_gone = threading.Event()  # its launcher's token went away
         self.problem: str | None = None  # what ended the test early
@@ -447,11 +451,14 @@ class Launcher:
                 self.latest[stream] = msg
                 if stream == "control" and msg["command"] in ("stop", "estop"):
                     self.stopped.set()
+                    if msg["source"] != self.source and self.foreign_stop is None:
+                        self.foreign_stop = f"{msg['command']} from {msg['source']}"
         except messages.DecodeError:
             pass
 
     def _control(self, publisher: Any, command: str, t: float) -> None:
-        publisher.put(messages.encode("control", seq=self.control_seq, t=t, command=command))
+        publisher.put(messages.encode("control", seq=self.control_seq, t=t, command=command,
+                                      source=self.source, run=self.run_id))
         self.control_seq += 1
 
     def _dead(self) -> str | None:
@@ -540,7 +547,7 @@ class Launcher:
                 for members in self.host.processes:
                     self._spawn(members, [
                         _service_file(self.out, name, self.dep, self.host, self.config, epoch,
-                                      self.extra)
+                                      self.extra, self.run_id if self.orchestrating else "")
                         for name in members])
                 code = self._orchestrate(control, epoch, duration) if self.orchestrating \
                     else self._follow()
@@ -610,6 +617,9 @@ class Launcher:
         while clock() < duration:
             problem = self._dead()
             if problem:
+                break
+            if self.foreign_stop is not None:
+                problem = f"{self.foreign_stop} (not this launcher)"
                 break
             problem = self._went_safe()
             if problem:

@@ -23,6 +23,7 @@ import msgpack
 
 VERSION = 1
 BIG = 1e9  # magnitude bound of any numeric field unless a tighter range is given
+MAX_TEXT = 200  # longest string field
 
 log = logging.getLogger("rthm.messages")
 
@@ -142,6 +143,9 @@ STREAMS: dict[str, Stream] = {
         Stream("control", "launch", "lifecycle commands to every service", (
             Field("command", str, "-", "arm, start, stop or estop",
                   choices=("arm", "start", "stop", "estop")),
+            Field("source", str, "-", "who sent it: `orchestrator@HOST` for the launcher"),
+            Field("run", str, "-", "run id the orchestrating launcher chose; services of its "
+                  "host refuse an arm or start of another run (stop and estop always count)"),
         ), reliable=True),
     )
 }
@@ -260,6 +264,8 @@ def _validate(stream: str, msg: Mapping[str, Any]) -> None:
                 raise DecodeError(f"{stream}.{name}: not a boolean")
         elif kind is not str or (choices and value not in choices):
             raise DecodeError(f"{stream}.{name}: {value!r} is not one of {choices}")
+        elif len(value) > MAX_TEXT:
+            raise DecodeError(f"{stream}.{name}: longer than {MAX_TEXT} characters")
 
 
 class Inbox:

@@ -239,7 +239,8 @@ def test_in_a_group_a_state_runs_estimation_and_actuation_in_the_publishers_thre
             t = k * T
             theta_e = 0.02 * np.sin(2 * np.pi * 0.5 * t) + 1e-4 * k
             if k == arm_at:
-                act.control.put_message(messages.message("control", seq=0, t=t, command="arm"))
+                act.control.put_message(messages.message("control", seq=0, t=t, command="arm",
+                        source="test", run=""))
             bus.deliver("state", messages.message("state", seq=k, t=t, theta_e=theta_e,
                                                   **values))
             assert commands.received == k + 1  # answered before deliver() returned
@@ -344,7 +345,8 @@ def test_the_actuation_goes_safe_within_a_period_of_the_limit_when_inputs_stop(
     session = act.session
 
     def control(command: str) -> None:
-        act.control.put(messages.encode("control", seq=0, t=0.0, command=command))
+        act.control.put(messages.encode("control", seq=0, t=0.0, command=command,
+                source="test", run=""))
 
     try:
         arrived = time.monotonic()
@@ -406,7 +408,7 @@ def test_an_estop_wakes_the_actuation_at_once_with_no_estimate_coming(
         for seq, command in enumerate(("arm", "estop")):
             sent = time.monotonic()
             act._on_control_sample(Sample(messages.encode("control", seq=seq, t=0.0,
-                                                          command=command)))
+                                                          command=command, source="test", run="")))
             while time.monotonic() < sent + 2.0 and act.state != ("armed", "safe")[seq]:
                 time.sleep(0.0005)
             assert time.monotonic() - sent < 0.05, command  # not the 1 s idle wake-up
@@ -436,9 +438,11 @@ def test_the_safe_sequence_ramps_at_the_rate_limit_however_often_the_loop_wakes(
     try:
         for k in range(60):
             if k == 5:
-                act.control.put(messages.encode("control", seq=0, t=0.0, command="arm"))
+                act.control.put(messages.encode("control", seq=0, t=0.0, command="arm",
+                        source="test", run=""))
             if k == 20:
-                act.control.put(messages.encode("control", seq=1, t=0.0, command="estop"))
+                act.control.put(messages.encode("control", seq=1, t=0.0, command="estop",
+                        source="test", run=""))
             estimate(k, 0.0 if k < 20 else 3.0)  # the minimum tension now 3 rad away
             time.sleep(T)
     finally:

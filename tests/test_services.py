@@ -146,7 +146,8 @@ def test_more_signals_never_cut_the_actuations_safe_hold_short(tmp_path: Path) -
             feeder.start()
             deadline = time.monotonic() + 20.0
             while not any(c["enabled"] for c in commands) and time.monotonic() < deadline:
-                control.put(messages.encode("control", seq=0, t=0.0, command="arm"))
+                control.put(messages.encode("control", seq=0, t=0.0, command="arm",
+                        source="test", run=""))
                 time.sleep(0.3)
             assert any(c["enabled"] for c in commands), proc.stderr.read() if proc.poll() else ""
             proc.send_signal(signal.SIGTERM)

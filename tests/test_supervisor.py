@@ -286,7 +286,7 @@ def run_service(kind: str, at: int, steps: int) -> dict[int, tuple[str, bool]]:
         clock.now = EPOCH + t
         if k in controls:
             act.control.put_message(messages.message("control", seq=k, t=t,
-                                                     command=controls[k]))
+                                                     command=controls[k], source="test", run=""))
         if k >= back and not (kind == "link-down" and k >= at):
             act.refs.put_message(messages.message(
                 "force_ref", seq=k - back, t=(k - back) * T, force_ref=7.0, x_N=0.0,
@@ -331,7 +331,8 @@ def test_an_estop_is_never_lost_to_a_later_command_or_a_message_from_the_future(
     act._step()
     for seq, (t, command) in enumerate([(0.0, "arm"), (1e9, "start"), (0.02, "estop"),
                                         (0.02, "start")]):
-        act.control.put_message(messages.message("control", seq=seq, t=t, command=command))
+        act.control.put_message(messages.message("control", seq=seq, t=t, command=command,
+                source="test", run=""))
     clock.now = EPOCH + T
     act._step()
     assert act.state == "safe" and act.reason == "estop"
@@ -383,3 +384,33 @@ def test_the_rig_service_refuses_commands_beyond_its_limits_or_times_and_keeps_g
         force_ff=2.0))
     late._apply_command()
     assert not late.enabled and late.counters["refused_too_old"] == 1
+
+
+def test_an_arm_of_another_run_is_refused_and_an_estop_counts_whoever_sent_it() -> None:
+    """Control commands carry the orchestrator's identity and run id: an arm or start of
+    another run (a late launcher's, a foreign client's) is refused and counted; a stop or
+    estop is honoured from anyone (the safe direction), and who sent it is kept."""
+    from rthm.services.actuation import ActuationService
+
+    clock = VirtualClock(EPOCH)
+    settings = ServiceSettings(rig="runs", epoch=EPOCH, run="r1")
+    act = ActuationService(settings, case(), monotonic=clock)
+    act.attach(FakeSession(clock))
+    act.setup()
+
+    def control(seq: int, command: str, run: str, source: str) -> None:
+        t = 0.02 * seq
+        clock.now = EPOCH + t
+        act.inputs.put_message(messages.message(
+            "predicted", seq=seq, t=t, theta_w=0.0, theta_w_pred=0.0, x_P_hat=0.2, x_pred=0.2,
+            force_hat=7.0, force_meas=7.0, theta_M=0.4, horizon=0.04, horizon_sub=0.06))
+        act.control.put_message(messages.message("control", seq=seq, t=t, command=command,
+                                                 source=source, run=run))
+        act._step()
+
+    control(0, "arm", "r0", "orchestrator@old")
+    assert act.state != "armed" and act.counters["control_refused"] == 1
+    control(1, "arm", "r1", "orchestrator@rig")
+    assert act.state == "armed"
+    control(2, "estop", "", "console@10.0.0.9")
+    assert act.state == "safe" and act.stopped_by == "console@10.0.0.9"
