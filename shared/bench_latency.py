@@ -71,7 +71,7 @@ specs, logs, results, MCAP files). ``latency.json``, all times in seconds::
      "skipped": [reason, ...], "wall": s of the whole run,
      "targets": {"hop_ratio_p50": T, "<loop key>": T, "logger_lost": T}}
 
-where ``P = {"n", "p50", "p90", "p99", "max", "mean"}`` (null when there is no sample) and
+where ``P = {"n", "p50", "p90", "p99", "p999", "max", "mean"}`` (null when there is no sample) and
 ``T = {"value", "target", "met", "summary"}``. ``codec`` is the hot-loop cost of one call in
 the parent process; ``codec_in_run`` the same calls timed inside the hop run (cold caches at a
 few hundred Hz). ``lateness`` is the sensing loop's wake-up time after each deadline.
@@ -150,14 +150,15 @@ QUICK = Plan(hop_n=300, hop_warmup=50, loops=((100.0, 1.0, "separate", 0),
 
 
 def percentiles(samples: Sequence[float] | np.ndarray) -> dict[str, float]:
-    """``n`` and p50, p90, p99, max and mean of latency samples [s] (NaN when empty)."""
+    """``n`` and p50, p90, p99, p99.9, max and mean of latency samples [s] (NaN when
+    empty)."""
     x = np.asarray(samples, dtype=float)
     if x.size == 0:
-        return {"n": 0, "p50": math.nan, "p90": math.nan, "p99": math.nan, "max": math.nan,
-                "mean": math.nan}
-    p50, p90, p99 = np.percentile(x, [50, 90, 99])
+        return {"n": 0, "p50": math.nan, "p90": math.nan, "p99": math.nan, "p999": math.nan,
+                "max": math.nan, "mean": math.nan}
+    p50, p90, p99, p999 = np.percentile(x, [50, 90, 99, 99.9])
     return {"n": int(x.size), "p50": float(p50), "p90": float(p90), "p99": float(p99),
-            "max": float(x.max()), "mean": float(x.mean())}
+            "p999": float(p999), "max": float(x.max()), "mean": float(x.mean())}
 
 
 def count_logged(files: Iterable[str | Path], keys: Sequence[str]) -> dict[str, dict[str, int]]:
@@ -921,7 +922,7 @@ def _us(x: float | None) -> str:
 
 def _row(name: str, p: dict[str, Any], notes: str) -> str:
     return (f"| {name} | {p['n']} | {_ms(p['p50'])} | {_ms(p['p90'])} | {_ms(p['p99'])} | "
-            f"{_ms(p['max'])} | {notes} |")
+            f"{_ms(p.get('p999'))} | {_ms(p['max'])} | {notes} |")
 
 
 def targets(figures: dict[str, Any]) -> dict[str, dict[str, Any]]:
@@ -971,8 +972,8 @@ def markdown(figures: dict[str, Any]) -> list[str]:
         f"rthm bench latency{' (quick)' if figures['quick'] else ''}: loopback, peer mode, "
         f"{figures['host']['cpus']} CPUs, load {figures['host']['loadavg_start']:.2f}",
         "",
-        "| measurement | n | p50 [ms] | p90 [ms] | p99 [ms] | max [ms] | notes |",
-        "|---|---|---|---|---|---|---|",
+        "| measurement | n | p50 [ms] | p90 [ms] | p99 [ms] | p99.9 [ms] | max [ms] | notes |",
+        "|---|---|---|---|---|---|---|---|",
         _row("hop rthm: encode → put → Inbox.put", hop["rthm"],
              f"received {hop['received']['rthm']}/{hop['sent']['rthm']} incl. warm-up, "
              f"inbox gaps {hop['inbox']['gaps']}; encode + Inbox.put p50 "

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import ctypes
 import dataclasses
+import gc
 import json
 import logging
 import math
@@ -470,6 +471,7 @@ class Service:
         """Set up, then loop until stopped or :meth:`loop_once` says so. 0, or 1 on an error."""
         try:
             self.setup()
+            quiet_collector()
             self.ready.set()
             while not self.stop.is_set() and not self._finished:
                 self.wait()
@@ -534,6 +536,15 @@ class Service:
 
     def close(self) -> None:
         """Release the service's own resources (files, hardware) after make_safe."""
+
+
+def quiet_collector() -> None:
+    """After set-up: collect once, then freeze what exists (``gc.freeze``), so that the
+    collector's later passes do not walk the long-lived objects (modules, blocks, buffers)
+    while the loop runs; the loop's own short-lived garbage is still collected. (Measured per
+    process over a Case I run: one full collection of 45-72 ms each, at start-up.)"""
+    gc.collect()
+    gc.freeze()
 
 
 PR_SET_TIMERSLACK = 29  # prctl(2)

@@ -825,9 +825,10 @@ def collect(out: Path, config: Config, case: str) -> Any:
     result.kpis["log_bad_payloads"] = bad
     lat = sig.get("latency")
     if lat is not None and np.isfinite(lat).any():
+        p50, p90, p99, p999 = np.nanpercentile(lat, [50, 90, 99, 99.9])
         result.kpis["latency"] = {
-            "median": float(np.nanmedian(lat)), "p90": float(np.nanpercentile(lat, 90)),
-            "max": float(np.nanmax(lat)),
+            "median": float(p50), "p90": float(p90), "p99": float(p99), "p999": float(p999),
+            "max": float(np.nanmax(lat)), "t_max": float(t[int(np.nanargmax(lat))]),
             "age_median": float(np.nanmedian(sig["age"])),
         }
     actuator = streams.get("actuator")
@@ -910,9 +911,10 @@ def cmd_launch(args: Any) -> int:
         print(line)
     if "latency" in result.kpis:
         lat = result.kpis["latency"]
-        print(f"  {'loop latency median / p90 / max':<34} {1e3 * lat['median']:.1f} / "
-              f"{1e3 * lat['p90']:.1f} / {1e3 * lat['max']:.1f} ms "
-              f"(reference age in use {1e3 * lat['age_median']:.0f} ms)")
+        print(f"  {'loop latency p50 / p99 / p99.9 / max':<34} {1e3 * lat['median']:.1f} / "
+              f"{1e3 * lat['p99']:.1f} / {1e3 * lat['p999']:.1f} / {1e3 * lat['max']:.1f} ms "
+              f"(max at t = {lat['t_max']:.1f} s; reference age in use "
+              f"{1e3 * lat['age_median']:.0f} ms)")
     if "command_delay" in result.kpis:
         cd = result.kpis["command_delay"]
         print(f"  {'sample -> motor command median':<34} {1e3 * cd['median']:.1f} ms")

@@ -28,7 +28,7 @@ from rthm.bench_latency import (
 )
 from rthm.logwriter import LogWriter
 
-P_KEYS = {"n", "p50", "p90", "p99", "max", "mean"}
+P_KEYS = {"n", "p50", "p90", "p99", "p999", "max", "mean"}
 
 
 def _strict_json(text: str) -> Any:
@@ -51,7 +51,7 @@ def test_quick_mode_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str
 def _check_percentiles(p: dict[str, Any], n: int | None = None) -> None:
     assert set(p) == P_KEYS
     assert p["n"] > 0 if n is None else p["n"] == n
-    values = [p[k] for k in ("p50", "p90", "p99", "max")]
+    values = [p[k] for k in ("p50", "p90", "p99", "p999", "max")]
     assert all(isinstance(v, float) and math.isfinite(v) for v in values)
     assert values == sorted(values)
 
@@ -156,7 +156,8 @@ def test_loss_accounting_on_a_log_with_known_holes(tmp_path: Path) -> None:
 
 def test_percentiles() -> None:
     p = percentiles([float(k) for k in range(101)])
-    assert p == {"n": 101, "p50": 50.0, "p90": 90.0, "p99": 99.0, "max": 100.0, "mean": 50.0}
+    assert p == {"n": 101, "p50": 50.0, "p90": 90.0, "p99": 99.0, "p999": pytest.approx(99.9),
+                 "max": 100.0, "mean": 50.0}
     empty = percentiles([])
     assert empty["n"] == 0 and all(math.isnan(empty[k]) for k in P_KEYS - {"n"})
 

@@ -242,6 +242,8 @@ def test_killing_the_logger_leaves_a_recoverable_file(tmp_path: Path) -> None:
     checked = 0
     for topic, seqs in by_topic.items():
         stream = messages_module.stream_of(topic)
+        if stream not in messages_module.STREAMS:
+            continue  # the writer's own records (a best-effort stream's gaps)
         if stream == "control" or not messages_module.STREAMS[stream].reliable:
             continue
         checked += 1
