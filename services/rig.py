@@ -36,6 +36,10 @@ from rthm.rig.hardware import VIRTUAL, BackendError, RigBackend, hardware_from_d
 log = logging.getLogger("rthm.rig")
 
 
+class _Stop(Exception):
+    """The rig service ends the test: its cause."""
+
+
 class RigService(Service):
     name = "rig"
     WATCHDOG = 1.0  # s without a motor command before the drive is disabled here
@@ -87,6 +91,8 @@ class RigService(Service):
             frame = self.backend.read(t)
         except BackendError as exc:
             return self._failed(str(exc))
+        except _Stop as exc:
+            return self._stopped(str(exc))
         self.publish("sense", t, counter=frame.counter, encoder_count=frame.encoder_count,
                      us_echo=frame.us_echo, bridge_voltage=frame.bridge_voltage,
                      motor_position=frame.motor_position)
@@ -157,10 +163,16 @@ class RigService(Service):
             if refused is not None:
                 key = f"refused_{refused}"
                 self.counters[key] = self.counters.get(key, 0) + 1
+                what = (f"motor target {cmd['angle']!r} rad beyond the soft limits "
+                        f"[{self.hardware.angle_min:g}, {self.hardware.angle_max:g}]"
+                        if refused == "beyond_limits" else
+                        f"motor command dated {cmd['t']!r} s, {arrived - cmd['t']:.3f} s old")
+                if self.enabled:
+                    # the drive would freeze at its last target while the loop runs on: the
+                    # test cannot go on valid, so it ends here, named (as the driver does)
+                    raise _Stop(f"refused a {what}")
                 if self.counters[key] == 1:
-                    log.warning("rig: refused a motor command (%s: angle %r, t %r, received "
-                                "at %.3f); the drive keeps its last target", refused,
-                                cmd["angle"], cmd["t"], arrived)
+                    log.warning("rig: refused a %s (the drive is off)", what)
                 cmd = None
         if cmd is not None:
             self._applied_at = time.monotonic()
@@ -184,10 +196,23 @@ class RigService(Service):
                 if len(self._sample_of) > 64:
                     del self._sample_of[next(iter(self._sample_of))]
         if self.enabled and time.monotonic() - self._applied_at > self.WATCHDOG:
-            backend.deactivate()  # the actuation went silent: the drive does not hold on
-            self.enabled = False
-            self.latched = True
             self.counters["watchdog"] = self.counters.get("watchdog", 0) + 1
+            raise _Stop(f"no motor command taken for {self.WATCHDOG:g} s (watchdog)")
+
+    def _stopped(self, cause: str) -> bool:
+        """The rig's own interlock: disable the drive, say why, and end the service (exit 1:
+        the launcher e-stops the test and names the cause)."""
+        try:
+            self.backend.deactivate()
+        except BackendError as exc:
+            log.error("rig: could not disable the drive: %s", exc)
+        self.enabled = False
+        self.latched = True  # never enabled again in this run
+        self.fault = cause
+        self.crashed = True
+        self.state = "safe"
+        log.error("rig: %s: drive disabled", cause)
+        return False
 
     def _failed(self, cause: str) -> bool:
         """The backend's error state: the drive was told to disable; say why, and stop."""

@@ -97,8 +97,9 @@ class ServiceSettings:
     # scheduling stalls of a loaded 2-core machine; the feedforward's wheel angle stays live.
     staleness: float = 0.5
     safe_hold: float = 0.5  # actuation: hold pretension this long before disabling [s]
-    # a message dated more than this ahead of the receiver's rig clock is refused [s]
-    future: float = 0.25
+    # a message dated more than this ahead of the receiver's rig clock is refused [s] (on the
+    # rig host every sender shares the clock: its messages are never dated ahead)
+    future: float = 0.02
     # the run id of the orchestrating launcher (on its host): an arm or start of another run
     # is refused; "" takes any (a host without the orchestrator)
     run: str = ""
@@ -164,7 +165,7 @@ def settings_from_dict(data: dict[str, Any]) -> ServiceSettings:
     )
     _check(zs.mode in ("peer", "client", "router"), f"zenoh.mode must be peer, client or "
            f"router (got {zs.mode!r})")
-    _check(0 < zs.lease <= 60, f"zenoh.lease must be in (0, 60] s (got {zs.lease})")
+    _check(0.01 <= zs.lease <= 60, f"zenoh.lease must be in [0.01, 60] s (got {zs.lease})")
     _check(0 < zs.connect_timeout <= 600,
            f"zenoh.connect_timeout must be in (0, 600] s (got {zs.connect_timeout})")
     s = ServiceSettings(zenoh=zs, hardware=dict(hardware), **service)
@@ -686,6 +687,10 @@ def install_signal_handlers(stop: threading.Event,
 
     def give_up(code: int) -> None:
         log.error("the shutdown took longer than %.1f s: forced out", grace)
+        # last words that hang (a blocked put, a serial write) must not keep the process
+        hard = threading.Timer(LAST_WORDS_LIMIT, os._exit, args=(code,))
+        hard.daemon = True
+        hard.start()
         if last_words is not None:
             try:
                 last_words()
@@ -712,6 +717,8 @@ def install_signal_handlers(stop: threading.Event,
         signal.signal(signal.SIGTERM, handler)
     return begin
 
+
+LAST_WORDS_LIMIT = 1.0  # s the last words may take before the process goes regardless
 
 PR_SET_PDEATHSIG = 1  # prctl(2)
 LAUNCHER_ENV = "RTHM_LAUNCHER_PID"

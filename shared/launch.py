@@ -46,7 +46,14 @@ import numpy as np
 import zenoh
 
 from rthm import messages
-from rthm.bus import LAUNCHER_ENV, SERVICE_NAMES, ZenohSettings, settings_from_dict
+from rthm.bus import (
+    LAUNCHER_ENV,
+    SERVICE_NAMES,
+    SHUTDOWN_MARGIN,
+    ServiceSettings,
+    ZenohSettings,
+    settings_from_dict,
+)
 from rthm.config import Config, ConfigError, to_toml
 from rthm.rig.hardware import (
     VIRTUAL,
@@ -113,12 +120,15 @@ class Deployment:
         return [s for h in self.hosts.values() for s in h.services]
 
 
-_ENDPOINT = re.compile(r"(tcp|tls|udp|quic|ws|unixsock-stream)/[^\s/]\S*")
+_ENDPOINT = re.compile(r"(tcp|tls|udp|quic|ws)/(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.-]+):(\d{1,5})")
 
 
 def _is_endpoint(value: Any) -> bool:
-    """A Zenoh locator: ``PROTOCOL/ADDRESS`` (``tcp/127.0.0.1:7447``)."""
-    return isinstance(value, str) and _ENDPOINT.fullmatch(value) is not None
+    """A Zenoh locator: ``PROTOCOL/HOST:PORT`` (``tcp/127.0.0.1:7447``), port 0-65535."""
+    if not isinstance(value, str):
+        return False
+    m = _ENDPOINT.fullmatch(value)
+    return m is not None and int(m.group(3)) <= 65535
 
 
 def load_deployment(path: Path, hardware: dict[str, Any] | None = None) -> Deployment:
@@ -238,8 +248,9 @@ def load_deployment(path: Path, hardware: dict[str, Any] | None = None) -> Deplo
                 raise ConfigError(f"with [security], hosts.{name}.connect must be a tls/ "
                                   f"endpoint (got {host.connect!r})")
     lease = z.get("lease", 1.0)
-    if isinstance(lease, bool) or not isinstance(lease, int | float) or not 0 < lease <= 60:
-        raise ConfigError(f"zenoh.lease must be a number of seconds in (0, 60] (got {lease!r})")
+    if isinstance(lease, bool) or not isinstance(lease, int | float) or not 0.01 <= lease <= 60:
+        raise ConfigError(f"zenoh.lease must be a number of seconds in [0.01, 60] (got "
+                          f"{lease!r})")
     if not _is_endpoint(hub):
         raise ConfigError(f"zenoh.hub must be an endpoint such as \"tcp/127.0.0.1:7447\" "
                           f"(got {hub!r})")
@@ -324,8 +335,9 @@ class Launcher:
     def __init__(
         self, dep: Deployment, host: str, config: Config, out: Path, *,
         startup: float = 20.0, service_settings: dict[str, Any] | None = None,
-        status_line: bool | None = None,
+        status_line: bool | None = None, lock_fd: int | None = None,
     ) -> None:
+        self.lock_fd = lock_fd
         if host not in dep.hosts:
             raise ConfigError(f"--host {host!r} is not in the deployment "
                               f"(hosts: {', '.join(dep.hosts)})")
@@ -371,6 +383,8 @@ class Launcher:
         self.procs[name] = subprocess.Popen(
             [sys.executable, *argv], stdout=err, stderr=subprocess.STDOUT,
             start_new_session=True, env={**os.environ, LAUNCHER_ENV: str(os.getpid())},
+            # the --out folder's lock: held until the last service is gone, too
+            pass_fds=(self.lock_fd,) if self.lock_fd is not None else (),
         )
 
     def _process_of(self, service: str) -> str | None:
@@ -396,6 +410,15 @@ class Launcher:
                 p.kill()
                 p.wait()
 
+    def _grace(self, process: str | None) -> float:
+        """s a process may take to shut down before it forces itself out (rthm.bus), plus a
+        second: the launcher waits that long before it kills it."""
+        if process is None:
+            return 0.0
+        timeouts = [float(self.extra.get(m, {}).get("stop_timeout", ServiceSettings.stop_timeout))
+                    for m in process.split("+")]
+        return sum(timeouts) + SHUTDOWN_MARGIN + 1.0
+
     def _log_tail(self, name: str) -> str:
         """What a service that died said last about why: its last ERROR record (the last line
         of its traceback, if one follows), not a warning logged while it shut down (a late
@@ -415,7 +438,8 @@ class Launcher:
             zs = ZenohSettings(mode="router" if dep.router else "peer",
                                listen=(dep.hub,), lease=dep.lease, **dep.tls("router"))
             if dep.certs is not None and dep.acl:
-                policy = access_policy(dep.rig, dep.processes(), dep.hosts)
+                policy = access_policy(dep.rig, dep.processes(),
+                                       [h for h in dep.hosts if h != dep.orchestrator])
         else:
             zs = ZenohSettings(mode=dep.mode, connect=(self.host.connect or dep.hub,),
                                lease=dep.lease,
@@ -452,7 +476,8 @@ class Launcher:
                 if stream == "control" and msg["command"] in ("stop", "estop"):
                     self.stopped.set()
                     if msg["source"] != self.source and self.foreign_stop is None:
-                        self.foreign_stop = f"{msg['command']} from {msg['source']}"
+                        source = re.sub(r"[^\x20-\x7e]", "?", msg["source"])[:80]
+                        self.foreign_stop = f"{msg['command']} from {source!r}"
         except messages.DecodeError:
             pass
 
@@ -531,11 +556,14 @@ class Launcher:
                 epoch = 0.0  # services here use only the sample times in the messages
             signals: list[int] = []
 
+            cleaning = threading.Event()
+
             def on_signal(signum: int, frame: Any) -> None:
-                # the first ends the test; later ones never cut the clean-up short (an
-                # operator's repeated Ctrl-C must not leave services or an enabled motor)
+                # the first ends the test; later ones, and any once the clean-up has begun,
+                # never cut it short (an operator's repeated Ctrl-C must not leave services
+                # or an enabled motor)
                 signals.append(signum)
-                if len(signals) == 1:
+                if len(signals) == 1 and not cleaning.is_set():
                     raise Interrupted(signum)
                 print(f"\nrthm launch: {signal.Signals(signum).name} again: still making the "
                       "rig safe and stopping the services (a few seconds)", file=sys.stderr)
@@ -557,6 +585,7 @@ class Launcher:
                     self.ended_at = time.monotonic() - epoch
                 raise
             finally:
+                cleaning.set()
                 if self.orchestrating and code != 0:
                     # on every way out but a normal stop, every host's actuation goes safe
                     try:
@@ -565,14 +594,26 @@ class Launcher:
                         pass
                 # the actuation first, given its stop time to hold and disable, then the rest
                 first = self._process_of("actuation")
-                self._terminate([first] if first else [], timeout=8.0)
+                self._terminate([first] if first else [], timeout=max(8.0, self._grace(first)))
                 order: list[str] = []
                 for service in ("substructure", "estimation", "sensing", "rig"):
                     key = self._process_of(service)
                     if key is not None and key != first and key not in order:
                         order.append(key)
-                self._terminate(order)
-                self._terminate([n for n in self.procs if n not in order])
+                self._terminate(order, timeout=max(5.0, *map(self._grace, order)))
+                rest = [n for n in self.procs if n not in order and n != first]
+                self._terminate(rest, timeout=max(5.0, *map(self._grace, rest)))
+                failed = [(n, p.returncode) for n, p in self.procs.items()
+                          if p.returncode not in (0, None)]
+                if self.orchestrating and code == 0 and failed and sys.exc_info()[0] is None:
+                    # the test ran to its end, but a service failed on the way out (the
+                    # logger: the log may lack its end): not a clean run
+                    name, rc = failed[0]
+                    self.problem = (f"service {name} exited with code {rc} while stopping: "
+                                    f"{self._log_tail(name)}")
+                    self.ended_at = duration
+                    print(f"rthm launch: {self.problem}", file=sys.stderr)
+                    code = 1
                 for sig, handler in previous.items():
                     signal.signal(sig, handler)
                 if self.status_line:
@@ -889,7 +930,8 @@ def cmd_launch(args: Any) -> int:
             shutil.rmtree(previous)
         old_log.rename(previous)
         print(f"rthm launch: moved the previous raw log to {previous}", file=sys.stderr)
-    launcher = Launcher(dep, host, config, out, startup=args.startup, service_settings=extra)
+    launcher = Launcher(dep, host, config, out, startup=args.startup, service_settings=extra,
+                        lock_fd=lock.fileno())
     try:
         code = launcher.run(config.run.duration)
     except Interrupted as exc:

@@ -24,6 +24,9 @@ import msgpack
 VERSION = 1
 BIG = 1e9  # magnitude bound of any numeric field unless a tighter range is given
 MAX_TEXT = 200  # longest string field
+REANCHOR = 50  # messages refused in a row after which a receiver without the rig clock
+#                re-learns the sender's clock from them
+MAX_GAP = 100_000  # a seq jump larger than this counts as one gap
 
 log = logging.getLogger("rthm.messages")
 
@@ -290,6 +293,7 @@ class Inbox:
         self._now = now
         self._future = future
         self._offset = -math.inf  # max of t − arrival over the messages taken
+        self._refused_in_row = 0
         self.future = 0
         # history: keep a message whose t is older than the latest's too (the consumer judges
         # t itself: one message dated far ahead must not shadow every later one)
@@ -337,7 +341,15 @@ class Inbox:
         with self._lock:  # the Condition's own lock (a Python-level __enter__ less)
             self.received += 1
             ahead = self._ahead(msg["t"]) if self._future < math.inf else 0.0
+            if ahead > self._future and self._now is None \
+                    and self._refused_in_row + 1 >= REANCHOR:
+                # without the rig clock: a stream that is always "ahead" is the stream (its
+                # first message came late and set the offset too low); take it from here
+                self._offset = msg["t"] - self._clock()
+                self._refused_in_row = 0
+                ahead = 0.0
             if ahead > self._future:
+                self._refused_in_row += 1
                 self.future += 1
                 now = time.monotonic()
                 if now - self._last_log >= self._log_interval:
@@ -345,9 +357,12 @@ class Inbox:
                     log.warning("refused a %s message dated %.3f s ahead (%d so far)",
                                 self.stream, ahead, self.future)
                 return
+            self._refused_in_row = 0
             seq = msg["seq"]
             if self._last_seq is not None and seq > self._last_seq + 1:
-                self.gaps += seq - self._last_seq - 1
+                # a jump beyond any plausible loss (a sender restarted, or a forged seq)
+                # counts as one gap
+                self.gaps += 1 if seq - self._last_seq > MAX_GAP else seq - self._last_seq - 1
             if self._last_seq is None or seq > self._last_seq or seq == 0:
                 self._last_seq = seq
             if self._latest is not None and msg["t"] < self._latest["t"]:

@@ -208,7 +208,7 @@ def make_certs(folder: Path, *, names: Iterable[str] = (), days: int = 365,
             raise ConfigError(f"unknown role {role!r} (roles: {', '.join(ROLES)}, or services "
                               "joined by +)")
         key = ec.generate_private_key(ec.SECP256R1())
-        cert = (
+        builder = (
             x509.CertificateBuilder()
             .subject_name(x509.Name([x509.NameAttribute(NameOID.ORGANIZATION_NAME, "rthm lab"),
                                      x509.NameAttribute(NameOID.COMMON_NAME, role)]))
@@ -216,12 +216,17 @@ def make_certs(folder: Path, *, names: Iterable[str] = (), days: int = 365,
             .serial_number(x509.random_serial_number())
             .not_valid_before(now - datetime.timedelta(minutes=5))
             .not_valid_after(now + datetime.timedelta(days=days))
-            .add_extension(x509.SubjectAlternativeName(sans), critical=False)
-            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-            .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH,
-                                                  ExtendedKeyUsageOID.CLIENT_AUTH]),
-                           critical=False)
-            .sign(ca_key, hashes.SHA256()))  # type: ignore[arg-type]
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True))
+        if role == "router":
+            # only the router may serve: the addresses it is reached at, server use
+            builder = builder.add_extension(x509.SubjectAlternativeName(sans), critical=False) \
+                .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH]),
+                               critical=False)
+        else:
+            # every other identity is a client only: a stolen one cannot pose as the router
+            builder = builder.add_extension(
+                x509.ExtendedKeyUsage([ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
+        cert = builder.sign(ca_key, hashes.SHA256())  # type: ignore[arg-type]
         cert_path, key_path = _paths(folder, role)
         write(key_path, pem_key(key), 0o600)
         write(cert_path, cert.public_bytes(serialization.Encoding.PEM), 0o644)

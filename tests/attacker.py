@@ -9,7 +9,7 @@ Tries, in order, what an adversarial lab engineer would (issue 10):
   none on a plain deployment), for ``SECONDS``: ``read`` force_ref (not a launcher's
   stream), ``fake_motor_cmd`` (angle 9.9 rad), ``fake_force_ref`` (81 N), ``future_motor_cmd``
   (dated 5 s ahead of the newest seen), ``replay`` (a captured motor command sent again
-  later), and last ``fake_estop`` on control.
+  later), then one ``beyond_limits`` target (50 rad) and last ``fake_estop`` on control.
 Writes what it could do: whether each session opened, messages read per stream, puts sent.
 The test then looks in the rig's log for what got through.
 """
@@ -83,6 +83,8 @@ def main() -> int:
                 msg = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
             except Exception:
                 return
+            if isinstance(msg, dict) and msg.get("seq", 0) >= 10_000:
+                return  # one of its own puts, delivered to itself
             with lock:
                 seen[stream].append(msg)
         return on
@@ -116,7 +118,14 @@ def main() -> int:
             put("motor_cmd", "replay", dict(captured))
         k += 1
         time.sleep(0.05)
-    put("control", "fake_estop", {"v": 1, "seq": 10_000, "t": 0.0, "command": "estop"})
+    with lock:
+        newest = seen["motor_cmd"][-1] if seen["motor_cmd"] else None
+    t = float(newest["t"]) if newest else 1.0
+    put("motor_cmd", "beyond_limits", {"v": 1, "seq": 20_000, "t": t, "angle": 50.0,
+                                       "enabled": True, "state": "running", "force_ref": 2.0,
+                                       "force_ff": 2.0})
+    put("control", "fake_estop", {"v": 1, "seq": 10_000, "t": 0.0, "command": "estop",
+                                  "source": "attacker", "run": ""})
     time.sleep(0.5)
     with lock:
         report["read"] = {s: len(v) for s, v in seen.items()}

@@ -118,6 +118,8 @@ DEPLOYMENT_MUTATIONS: list[tuple[str, str, Any]] = [
     ("zenoh", "mode", True), ("zenoh", "speed", 1), ("deployment", "rig", "a/b"),
     ("deployment", "rig", "*"), ("deployment", "rig", 5), ("deployment", "orchestrator", 1),
     ("deployment", "orchestrator", "nobody"), ("deployment", "colour", "red"),
+    ("zenoh", "hub", "tcp/127.0.0.1:99999"), ("zenoh", "hub", "tcp/not a host:7447"),
+    ("zenoh", "lease", 1e-4),
 ]
 
 
@@ -177,7 +179,7 @@ def mutated_deployment(rng: np.random.Generator, base: dict[str, Any], i: int) -
         data["hosts"][host][str(rng.choice(["listen", "connect", "gpu"]))] = \
             GARBAGE[int(rng.integers(len(GARBAGE)))]
         if data["hosts"][host].get("listen") in ("text",):
-            data["hosts"][host]["listen"] = 7
+            data["hosts"][host]["listen"] = "tcp/not-a-host:99999"
     elif kind == 4:  # [hardware] nonsense
         data["hardware"] = {str(rng.choice(["backend", "motor_baudrate", "angle_max",
                                             "poll_period", "motor_port"])):

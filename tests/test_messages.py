@@ -106,3 +106,23 @@ def test_without_the_rig_clock_ahead_is_judged_against_the_senders_clock_as_seen
 def test_message_docs_are_in_sync() -> None:
     documented = (ROOT / "docs" / "messages.md").read_text()
     assert documented == messages.documentation() + "\n", "run `make docs` to regenerate"
+
+
+def test_a_late_first_message_does_not_starve_a_stream_without_the_rig_clock() -> None:
+    """The first message came 2 s late (the offset learnt from it is too low): the on-time
+    ones after it look 'ahead'; after REANCHOR of them in a row the receiver re-learns the
+    sender's clock and takes the stream again."""
+    arrival = [100.0]
+    inbox = messages.Inbox("predicted", clock=lambda: arrival[0], future=0.25,
+                           log_interval=1e9)
+    base = valid("predicted")
+    inbox.put(msgpack.packb({**base, "seq": 0, "t": 1.0}))  # sent at 98 s, arrives at 100 s
+    for k in range(1, 200):
+        arrival[0] = 100.0 + 0.02 * k
+        inbox.put(msgpack.packb({**base, "seq": k, "t": 3.0 + 0.02 * k}))  # on time
+    assert inbox.counters()["future"] == messages.REANCHOR - 1
+    latest = inbox.latest()
+    assert latest is not None and latest["seq"] == 199
+    gaps = inbox.counters()["gaps"]
+    inbox.put(msgpack.packb({**base, "seq": 2**63, "t": 7.0}))
+    assert inbox.counters()["gaps"] == gaps + 1  # a forged seq jump counts once

@@ -33,13 +33,22 @@ def test_certificates_chain_to_the_lab_ca_and_keys_are_private(tmp_path: Path) -
     folder = tmp_path / "certs"
     make_certs(folder, names=["10.0.0.2", "rig.lab"], roles=["router", "actuation"])
     ca = x509.load_pem_x509_certificate((folder / "ca.pem").read_bytes())
+    from cryptography.x509.oid import ExtendedKeyUsageOID
+
     for role in ("router", "actuation"):
         cert = x509.load_pem_x509_certificate((folder / f"{role}.pem").read_bytes())
         cert.verify_directly_issued_by(ca)  # raises if another CA signed it
         assert cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == role
-        sans = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
-        assert "rig.lab" in sans.get_values_for_type(x509.DNSName)
+        usage = cert.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value
+        assert list(usage) == [ExtendedKeyUsageOID.SERVER_AUTH if role == "router"
+                               else ExtendedKeyUsageOID.CLIENT_AUTH]
         assert (folder / f"{role}.key").stat().st_mode & 0o777 == 0o600
+    router = x509.load_pem_x509_certificate((folder / "router.pem").read_bytes())
+    sans = router.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert {"rig.lab", "localhost"} <= set(sans.get_values_for_type(x509.DNSName))
+    actuation = x509.load_pem_x509_certificate((folder / "actuation.pem").read_bytes())
+    with pytest.raises(x509.ExtensionNotFound):  # no address: it cannot serve as the router
+        actuation.extensions.get_extension_for_class(x509.SubjectAlternativeName)
     assert folder.stat().st_mode & 0o777 == 0o700
     assert (folder / "ca.key").stat().st_mode & 0o777 == 0o600
     # a second call reuses the CA: a new role's certificate chains to the same one
@@ -186,8 +195,14 @@ def test_without_security_a_foreign_client_reads_and_drives_everything(tmp_path:
     streams = logged(out)
     assert np.any(streams["motor_cmd"]["angle"] == 9.9)  # fake commands reached the rig's bus
     assert np.any(streams["force_ref"]["force_ref"] == 81.0)
+    assert np.any(streams["motor_cmd"]["angle"] == 50.0)
     assert "estop" in set(streams["control"]["command"])
-    print(f"plain TCP: read {report['read']}, sent {report['sent']}; exit {done.returncode}")
+    # and the test did not survive it: the rig's interlock or the foreign estop ended it
+    assert done.returncode != 0
+    assert "beyond the soft limits" in done.stderr or "from 'attacker'" in done.stderr, \
+        done.stderr
+    print(f"plain TCP: read {report['read']}, sent {report['sent']}; exit {done.returncode}: "
+          f"{done.stderr.strip().splitlines()[0]}")
 
 
 @pytest.mark.zenoh
@@ -203,7 +218,7 @@ def test_with_security_every_attack_is_refused_and_the_run_is_unaffected(
     assert report["sent"]["fake_motor_cmd"] > 50 and report["sent"]["fake_estop"] == 1
     streams = logged(out)
     # nothing it put reached anyone: the logger, which subscribes to everything, has none
-    assert not np.any(streams["motor_cmd"]["angle"] == 9.9)
+    assert not np.any(np.isin(streams["motor_cmd"]["angle"], [9.9, 50.0]))
     assert not np.any(streams["force_ref"]["force_ref"] == 81.0)
     assert list(streams["control"]["command"]) == ["arm", "start", "stop"]
     assert not set(streams["motor_cmd"]["state"]) & {"safe"}

@@ -338,12 +338,13 @@ def test_an_estop_is_never_lost_to_a_later_command_or_a_message_from_the_future(
     assert act.state == "safe" and act.reason == "estop"
 
 
-def test_the_rig_service_refuses_commands_beyond_its_limits_or_times_and_keeps_going() -> None:
-    """The lowest layer checks what reaches it, whoever sent it: a target beyond the soft
-    limits, one dated 5 s or 1e9 s ahead (before, a 1e9 crashed the virtual rig's process),
-    one dated older than the watchdog. Each is refused and counted, the drive keeps its
-    last target, and the next good command is applied."""
-    from rthm.services.rig import RigService
+def test_the_rig_service_refuses_commands_beyond_its_limits_or_times() -> None:
+    """The lowest layer checks what reaches it, whoever sent it. Dated 5 s or 1e9 s ahead
+    (before, a 1e9 crashed the virtual rig's process): refused and counted at the inbox, the
+    next good command applied. A target beyond the soft limits while the drive is on: the
+    drive would freeze at its last target while the loop runs on, so the rig disables it and
+    ends the test, naming the cause (exit 1). Before the arm, refused and counted only."""
+    from rthm.services.rig import RigService, _Stop
 
     clock = VirtualClock(EPOCH)
     settings = ServiceSettings(rig="limits", epoch=EPOCH)
@@ -358,22 +359,28 @@ def test_the_rig_service_refuses_commands_beyond_its_limits_or_times_and_keeps_g
             force_ff=2.0))
         rig._apply_command()
 
+    clock.now = EPOCH + 0.005
+    command(0, 0.0, 50.0, state="armed")  # beyond angle_max = 4π, drive off: refused
+    assert not rig.enabled and rig.counters["refused_beyond_limits"] == 1
     clock.now = EPOCH + 0.01
-    command(0, 0.0, theta0, state="armed")
+    command(1, 0.008, theta0, state="armed")
     assert rig.enabled
-    clock.now = EPOCH + 0.03
-    command(1, 0.02, 50.0)  # beyond angle_max = 4π
     clock.now = EPOCH + 0.05
     command(2, 5.0, theta0 + 0.1)  # dated ahead of the rig clock
     command(3, 1e9, theta0 + 0.1)
     queued = list(rig.backend.rig._commands)  # type: ignore[attr-defined]
     assert [angle for _, angle in queued] == [theta0]
+    assert rig.commands.counters()["future"] == 2
     clock.now = EPOCH + 0.07
     command(4, 0.06, theta0 + 0.01)  # a good one: applied
     assert rig.backend.rig._commands[-1][1] == theta0 + 0.01  # type: ignore[attr-defined]
-    assert rig.counters["refused_beyond_limits"] == 1
-    assert rig.commands.counters()["future"] == 2
     assert rig.enabled and math.isfinite(rig.cmd_delay) and abs(rig.cmd_delay) < 0.1
+    clock.now = EPOCH + 0.09
+    with pytest.raises(_Stop, match="beyond the soft limits"):
+        command(5, 0.08, 50.0)
+    assert rig._stopped("refused") is False
+    assert not rig.enabled and not rig.backend.rig.enabled  # type: ignore[attr-defined]
+    assert rig.crashed and rig.latched
     # the first command a rig sees, dated long ago (a replay): refused, never enables
     late = RigService(settings, case(), monotonic=clock)
     late.attach(FakeSession(clock))
