@@ -188,6 +188,7 @@ class RigService(Service):
             elif not cmd["enabled"] and self.enabled:
                 backend.deactivate()
                 self.enabled = False
+                self.latched = True  # enabled once per run (DESIGN §7): no re-arm after it
                 self.delay_meter.reset()  # the angle no longer follows the targets
             if cmd["enabled"]:
                 backend.write(cmd["angle"], arrived)

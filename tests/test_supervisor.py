@@ -421,3 +421,24 @@ def test_an_arm_of_another_run_is_refused_and_an_estop_counts_whoever_sent_it() 
     assert act.state == "armed"
     control(2, "estop", "", "console@10.0.0.9")
     assert act.state == "safe" and act.stopped_by == "console@10.0.0.9"
+
+
+def test_the_rig_enables_the_drive_once_per_run() -> None:
+    """DESIGN §7: after a disable, a later 'armed' command (a late or foreign one) does not
+    enable the drive again."""
+    from rthm.services.rig import RigService
+
+    clock = VirtualClock(EPOCH)
+    rig = RigService(ServiceSettings(rig="once", epoch=EPOCH), case(), monotonic=clock)
+    rig.attach(FakeSession(clock))
+    rig.setup()
+    theta0 = rig.backend.rig.state.theta_M  # type: ignore[attr-defined]
+    for seq, (enabled, state) in enumerate([(True, "armed"), (False, "stopped"),
+                                            (True, "armed")]):
+        clock.now = EPOCH + 0.01 * (seq + 1)
+        rig.commands.put_message(messages.message(
+            "motor_cmd", seq=seq, t=0.01 * seq + 0.005, angle=theta0, enabled=enabled,
+            state=state, force_ref=2.0, force_ff=2.0))
+        rig._apply_command()
+        assert rig.enabled == (seq == 0)
+    assert rig.counters["enable_refused"] == 1
