@@ -584,6 +584,11 @@ def _constant_load(value: float) -> None:
     )
 
 
+LOAD_SANITY = 10.0
+"""A hybrid load may saturate the force window (a stress test); this many times beyond it,
+it is refused."""
+
+
 def _check_reference(c: Config) -> None:
     """The reference must lie in the force window: the controller would clip it silently."""
     ctl = c.controller
@@ -618,12 +623,13 @@ def _check_reference(c: Config) -> None:
         swing = abs(ld.amplitude) if ld.kind in ("step", "sine", "chirp") else \
             ld.hs if ld.kind == "jonswap" else 0.0
         peak = float(scale.force_to_model(s.m_N * s.g + scale.force(abs(ld.offset) + swing)))
-        if peak > ctl.force_max:
+        if peak > LOAD_SANITY * ctl.force_max:
+            # a load that saturates the force window is a stress test (the controller clips
+            # it); one ten times beyond it is a typing error, not a test
             raise ConfigError(
                 f"the load holds the numerical mass at up to {peak:.4g} N (model scale: "
-                f"substructure.m_N·g + |load.offset| + its swing), above controller.force_max "
-                f"= {ctl.force_max:g} N: the rig could not apply even the static response; "
-                f"lower the load or raise controller.force_max"
+                f"substructure.m_N·g + |load.offset| + its swing), more than {LOAD_SANITY:g} "
+                f"× controller.force_max = {ctl.force_max:g} N: lower the load"
             )
         if tension < ctl.force_min:
             raise ConfigError(

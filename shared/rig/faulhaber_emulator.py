@@ -217,6 +217,9 @@ class FaulhaberEmulator:
         self._delay = 0.0
         self._drop = 0
         self._cond = threading.Condition()  # the controller's state and log
+        # a command's execution and its answer's transmission, against an alarm raised
+        # meanwhile (taken before _cond and _tx, never while holding either)
+        self._order = threading.RLock()
         # the TX line: its speed, when it is free, the answers in transit; taken before _cond
         self._tx = threading.Condition()
         self._baud = baudrate
@@ -302,11 +305,12 @@ class FaulhaberEmulator:
 
     def inject_overtemperature(self) -> None:
         """Overheat: the drive is disabled and (ANSW1/2) the message is sent at once."""
-        with self._cond:
-            self.overtemperature = True
-            self._set_enabled(False)
-        if self.answer_mode >= 1:
-            self._transmit(OVERTEMPERATURE, time.monotonic())
+        with self._order:  # the message goes out before any answer given after the disable
+            with self._cond:
+                self.overtemperature = True
+                self._set_enabled(False)
+            if self.answer_mode >= 1:
+                self._transmit(OVERTEMPERATURE, time.monotonic())
 
     def clear_overtemperature(self) -> None:
         """The drive has cooled down: ``EN`` is accepted again."""
@@ -381,6 +385,11 @@ class FaulhaberEmulator:
         line = "".join(text.split()).upper()
         if not line:
             return
+        with self._order:
+            self._answer(line, complete)
+
+    def _answer(self, line: str, complete: float) -> None:
+        """Execute one command and transmit its answer (holding ``_order``)."""
         with self._cond:
             self._log.append(line)
             self.counters["commands"] += 1
