@@ -600,9 +600,9 @@ class Launcher:
                     key = self._process_of(service)
                     if key is not None and key != first and key not in order:
                         order.append(key)
-                self._terminate(order, timeout=max(5.0, *map(self._grace, order)))
+                self._terminate(order, timeout=max([5.0, *map(self._grace, order)]))
                 rest = [n for n in self.procs if n not in order and n != first]
-                self._terminate(rest, timeout=max(5.0, *map(self._grace, rest)))
+                self._terminate(rest, timeout=max([5.0, *map(self._grace, rest)]))
                 failed = [(n, p.returncode) for n, p in self.procs.items()
                           if p.returncode not in (0, None)]
                 if self.orchestrating and code == 0 and failed and sys.exc_info()[0] is None:

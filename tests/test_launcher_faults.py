@@ -177,7 +177,7 @@ def test_the_other_hosts_launcher_ends_its_services_when_the_orchestrator_goes(
         for p in (rig, model):
             if p.poll() is None:
                 p.kill()
-    assert model.returncode != 0
+    assert model.returncode == 1 and "Traceback" not in err, err
     assert "orchestrating launcher (host rig) is gone" in err or "disappeared" in err, err
 
 
