@@ -54,19 +54,6 @@ def _paths(folder: Path, role: str) -> tuple[Path, Path]:
     return folder / f"{role}.pem", folder / f"{role}.key"
 
 
-def tls_settings(folder: Path, role: str, *, listening: bool) -> dict[str, Any]:
-    """``transport/link/tls`` of a session of ``role``: mutual TLS against the lab CA."""
-    cert, key = _paths(folder, role)
-    side = "listen" if listening else "connect"
-    return {
-        "root_ca_certificate": str(folder / f"{CA_NAME}.pem"),
-        f"{side}_certificate": str(cert),
-        f"{side}_private_key": str(key),
-        "enable_mtls": True,
-        "verify_name_on_connect": True,
-    }
-
-
 def check_folder(folder: Path, roles: Iterable[str]) -> None:
     """ConfigError naming the first file missing or readable by others."""
     if not folder.is_dir():
