@@ -349,7 +349,12 @@ def test_poll_raises_asynchronous_overtemperature(emulator: FaulhaberEmulator,
     assert drive.submit(0.5)
     emulator.inject_overtemperature()
     with pytest.raises(FaulhaberOvertemperature) as info:
-        _poll_until_idle(drive)
+        # the message may come after the batch's answers (the drive overheated once they
+        # were sent) or before them: poll as a loop would until it is in
+        deadline = time.monotonic() + TIMEOUT + SLACK
+        while time.monotonic() < deadline:
+            drive.poll()
+            time.sleep(0.001)
     assert emulator.path in str(info.value) and not drive.enabled
     _poll_until_idle(drive)
     assert not drive.submit(0.5)  # disabled now
