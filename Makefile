@@ -25,10 +25,10 @@ demo-mil: $(BIN)/.installed
 test: $(BIN)/.installed
 	$(BIN)/ruff check .
 	$(BIN)/mypy
-	$(BIN)/python -m pytest -q -n 2 -m "not zenoh"; rc=$$?; \
+	$(BIN)/python -m pytest -q -n 2 -m "not zenoh" --durations=10; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no tests: treating as a failure"; exit 1; fi; \
 	[ $$rc -eq 0 ] || exit $$rc; \
-	$(BIN)/python -m pytest -q -m zenoh; rc=$$?; \
+	$(BIN)/python -m pytest -q -m zenoh --durations=20; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no zenoh tests: treating as a failure"; exit 1; fi; \
 	exit $$rc
 

@@ -1,13 +1,13 @@
 """Actuation: the force controller under its supervisor (DESIGN §7), on the rig clock.
 
 The lifecycle, the staleness checks and the safe sequence are
-:class:`rthm.supervisor.Supervisor`'s, the very block the model-in-the-loop runner uses; this
-service only feeds it (estimates, force references, control commands, each with the rig time it
+:class:`rthm.runtime.supervisor.Supervisor`'s, the very block the model-in-the-loop runner uses;
+this service only feeds it (estimates, force references, control commands, each with the rig time it
 came at) and publishes what it commands. Every sample it also publishes the measured loop
 latency: the round trip of the newest force reference (its arrival on the rig clock minus the
 ``t`` it echoes) and the age of the reference in use (the ``t`` of the state being actuated
 minus the echoed ``t``), a steady whole number of periods chosen by
-:class:`rthm.loop.ReferenceBuffer`.
+:class:`rthm.runtime.loop.ReferenceBuffer`.
 """
 
 from __future__ import annotations
@@ -16,9 +16,9 @@ import math
 import time
 
 from rthm.blocks.horizon import HorizonEstimator
-from rthm.bus import Service, main_for
-from rthm.loop import Estimate, ReferenceBuffer
-from rthm.supervisor import MotorCommand, Supervisor
+from rthm.runtime.loop import Estimate, ReferenceBuffer
+from rthm.runtime.supervisor import MotorCommand, Supervisor
+from rthm.transport.bus import Service, main_for
 
 LAST_WORDS_GRACE = 0.2  # s between the forced disable and the forced exit
 IDLE_WAKE = 0.01  # s: the longest the loop waits with no estimate (control, staleness)

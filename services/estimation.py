@@ -11,9 +11,10 @@ predictor.fixed_latency``.
 
 from __future__ import annotations
 
-from rthm.bus import Service, main_for
-from rthm.loop import Estimation, Measurement, initial_tension
+from rthm.cases import initial_tension
 from rthm.rig.interface import rest_position
+from rthm.runtime.loop import Estimation, Measurement
+from rthm.transport.bus import Service, main_for
 
 FUTURE_TOLERANCE = 1.0  # s: an actuator message dated further ahead of the state is refused
 

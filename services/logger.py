@@ -17,9 +17,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from rthm.bus import Service, main_for
 from rthm.config import to_toml
-from rthm.logwriter import LogWriter, run_metadata
+from rthm.logs.writer import LogWriter, run_metadata
+from rthm.transport.bus import Service, main_for
 
 log = logging.getLogger("rthm.logger")
 

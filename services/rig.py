@@ -28,10 +28,10 @@ import math
 import time
 
 from rthm.blocks.actuator_delay import ActuatorDelayEstimator
-from rthm.bus import Deadlines, Service, main_for
+from rthm.cases import initial_tension
 from rthm.config import ConfigError
-from rthm.loop import initial_tension
 from rthm.rig.hardware import VIRTUAL, BackendError, RigBackend, hardware_from_dict, open_backend
+from rthm.transport.bus import Deadlines, Service, main_for
 
 log = logging.getLogger("rthm.rig")
 

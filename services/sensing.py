@@ -8,9 +8,9 @@ import math
 import time
 from typing import Any
 
-from rthm.bus import Deadlines, Service, main_for
-from rthm.loop import Sensing
 from rthm.rig.interface import SensorFrame, calibration_of
+from rthm.runtime.loop import Sensing
+from rthm.transport.bus import Deadlines, Service, main_for
 
 
 class SensingService(Service):

@@ -4,9 +4,10 @@ measures the whole loop latency on its own clock (DESIGN §4)."""
 
 from __future__ import annotations
 
-from rthm.bus import Service, main_for
-from rthm.loop import NumericalSubstructure, initial_tension
+from rthm.cases import initial_tension
 from rthm.rig.interface import rest_position
+from rthm.runtime.loop import NumericalSubstructure
+from rthm.transport.bus import Service, main_for
 
 
 class SubstructureService(Service):

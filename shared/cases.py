@@ -7,6 +7,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from rthm.blocks import loads
+from rthm.blocks.scaling import FroudeScale
 from rthm.config import Config, ConfigError, from_dict, load_toml, merge, parse_override
 
 
@@ -121,3 +125,39 @@ def describe() -> str:
 
 
 __all__ = ["CASES", "Case", "ConfigError", "describe", "resolve"]
+
+
+# -- what a configuration implies ---------------------------------------------------------
+
+def load_signal(config: Config, t: np.ndarray) -> np.ndarray:
+    """The configured load case sampled at ``t`` [N]."""
+    ld = config.load
+    if ld.kind == "constant":
+        return np.full_like(t, ld.offset, dtype=float)
+    if ld.kind == "step":
+        return loads.step(t, amplitude=ld.amplitude, t0=ld.t0, offset=ld.offset)
+    if ld.kind == "sine":
+        return loads.sine(t, amplitude=ld.amplitude, frequency=ld.frequency, offset=ld.offset)
+    if ld.kind == "chirp":
+        return loads.chirp(
+            t, amplitude=ld.amplitude, f_start=ld.f_start, f_end=ld.f_end,
+            duration=config.run.duration, method=ld.chirp_method, offset=ld.offset,
+        )
+    if ld.kind == "jonswap":
+        return ld.offset + loads.jonswap_series(
+            t, hs=ld.hs, tp=ld.tp, gamma=ld.gamma, seed=config.run.seed + 7919
+        )
+    raise ValueError(f"load.kind {ld.kind!r} is not known")
+
+
+def initial_tension(config: Config) -> float:
+    """Wire tension at rest before the test starts [N]."""
+    mode = config.run.mode
+    if mode == "hybrid":
+        s = config.substructure
+        scale = FroudeScale(s.scale)
+        # at rest with F_ext = offset: F_N = m_N g + F_ext (full scale) holds the physical mass
+        return float(scale.force_to_model(s.m_N * s.g + scale.force(config.load.offset)))
+    if mode in ("force_tracking", "decay"):
+        return float(load_signal(config, np.zeros(1))[0])
+    return 0.0

@@ -43,42 +43,10 @@ def progress_bar(desc: str, *, enabled: bool | None = None) -> Iterator[Callable
         bar.close()
 
 
-def _summary_lines(kpis: dict[str, Any]) -> list[str]:
-    lines = []
-
-    def add(label: str, value: Any, fmt: str = "{:.4g}", unit: str = "") -> None:
-        if isinstance(value, int | float) and not isinstance(value, bool):
-            lines.append(f"  {label:<34} {fmt.format(value)} {unit}".rstrip())
-
-    add("force MSE (12.1)", kpis.get("force_mse"), unit="N^2")
-    add("force NRMSE", kpis.get("force_nrmse"))
-    rths = kpis.get("rths") or {}
-    add("force delay J1 (cross-correlation)", rths.get("J1"), unit="s")
-    add("x_P NRMSE vs baseline", kpis.get("x_P_nrmse"))
-    add("x_N NRMSE vs baseline", kpis.get("x_N_nrmse"))
-    for ratio in kpis.get("psd_peak_ratios") or []:
-        add(f"x_P PSD peak ratio at {ratio['freq']:.3f} Hz", ratio.get("ratio"))
-    decay = kpis.get("decay") or {}
-    if decay:
-        if decay.get("overdamped"):
-            lines.append(f"  {'decay':<34} over-damped ({decay.get('n_peaks')} peaks)")
-        add("decay damping ratio (A.2)", decay.get("zeta"))
-        add("decay natural frequency", decay.get("f0"), unit="Hz")
-    delay = kpis.get("actuator_delay") or {}
-    if delay.get("windows"):
-        add(f"actuator delay (measured, horizon {delay.get('source')})",
-            1e3 * delay["delay"], fmt="{:.1f}", unit="ms")
-    add("wire tension min", kpis.get("wire_tension_min"), unit="N")
-    add("wire tension max", kpis.get("wire_tension_max"), unit="N")
-    timing = kpis.get("timing") or {}
-    add("real-time factor", timing.get("real_time_factor"), fmt="{:.0f}", unit="x")
-    return lines
-
-
 def cmd_run(args: argparse.Namespace) -> int:
-    from rthm import mil
     from rthm.cases import resolve
-    from rthm.output import check_out_dir, write_run
+    from rthm.results.output import check_out_dir, summary_lines, write_run
+    from rthm.runtime import mil
 
     name, config = resolve(args.case, args.set)
     for event in args.event:
@@ -101,7 +69,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if ended:
         print(f"  ended early: {ended['cause']} (safe sequence from {ended['safe_at']:.3f} s, "
               f"drive disabled at {ended['t']:.3f} s)")
-    for line in _summary_lines(result.kpis):
+    for line in summary_lines(result.kpis):
         print(line)
     if report is not None:
         print(f"report: {report}")
@@ -109,9 +77,9 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from rthm import sweep
     from rthm.cases import resolve
-    from rthm.output import check_out_dir
+    from rthm.results.output import check_out_dir
+    from rthm.tools import sweep
 
     name, config = resolve(args.case, args.set)
     grid = sweep.parse_grids(args.grid)
@@ -168,8 +136,8 @@ def cmd_cases(args: argparse.Namespace) -> int:
 
 
 def cmd_analyze(args: argparse.Namespace) -> int:
-    from rthm.analysis import SUMMARY_FIELDS, analysis_figures, analysis_summary
     from rthm.cases import resolve
+    from rthm.results.analysis import SUMMARY_FIELDS, analysis_figures, analysis_summary
 
     _, config = resolve(args.case, args.set)
     summary = analysis_summary(config.to_dict())
@@ -198,10 +166,10 @@ def cmd_analyze(args: argparse.Namespace) -> int:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "latency":
-        from rthm import bench_latency
+        from rthm.tools import bench_latency
 
         return bench_latency.main(args)
-    from rthm import bench
+    from rthm.tools import bench
 
     return bench.main(args)
 
@@ -209,7 +177,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 def cmd_service(args: argparse.Namespace) -> int:
     import importlib
 
-    from rthm.bus import SERVICE_NAMES, Service, load_service_file, run_group
+    from rthm.transport.bus import SERVICE_NAMES, Service, load_service_file, run_group
 
     members = args.name.split("+")
     for name in members:
@@ -245,13 +213,13 @@ def cmd_service(args: argparse.Namespace) -> int:
 
 
 def cmd_launch(args: argparse.Namespace) -> int:
-    from rthm.launch import cmd_launch as launch
+    from rthm.launcher.launch import cmd_launch as launch
 
     return launch(args)
 
 
 def cmd_messages(args: argparse.Namespace) -> int:
-    from rthm.messages import documentation as message_docs
+    from rthm.transport.messages import documentation as message_docs
 
     return _emit(message_docs() + "\n", args.write)
 
@@ -332,10 +300,11 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--write", help="write the reference to this file")
     sp.set_defaults(func=cmd_messages)
 
-    from rthm import delayproxy, replay, rigcheck, security
-    from rthm.identify_cli import add_parser as add_identify_parser
-    from rthm.logtools import add_parser as add_log_parsers
+    from rthm.launcher import certs
+    from rthm.logs.tools import add_parser as add_log_parsers
     from rthm.rig import emulated, faulhaber_emulator, frontend_emulator
+    from rthm.tools import delayproxy, replay, rigcheck
+    from rthm.tools.identify_cli import add_parser as add_identify_parser
 
     add_identify_parser(sub)
     replay.add_parser(sub)
@@ -345,7 +314,7 @@ def build_parser() -> argparse.ArgumentParser:
     faulhaber_emulator.add_parser(sub)
     frontend_emulator.add_parser(sub)
     emulated.add_parser(sub)
-    security.add_parser(sub)
+    certs.add_parser(sub)
 
     sp = sub.add_parser("bench", help="benchmarks that print figures")
     sp.add_argument("what", choices=("mil", "latency"))
@@ -356,7 +325,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _event(text: str) -> Any:
-    from rthm.mil import parse_event
+    from rthm.runtime.mil import parse_event
 
     try:
         return parse_event(text)

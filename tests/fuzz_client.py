@@ -20,7 +20,7 @@ import msgpack
 import numpy as np
 import zenoh
 
-from rthm import messages
+from rthm.transport import messages
 
 INPUT_STREAMS = ("sense", "state", "predicted", "force_ref", "motor_cmd", "latency")
 

@@ -18,10 +18,10 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from rthm import mil
 from rthm.blocks.actuator_delay import ActuatorDelayEstimator, ActuatorDelayParams
 from rthm.cases import resolve
 from rthm.config import Config
+from rthm.runtime import mil
 
 F = 0.5  # Hz: near the physical mode (0.52 Hz)
 W = 2 * math.pi * F
@@ -172,7 +172,7 @@ def test_mil_measures_the_virtual_rigs_delay_and_the_horizon_follows_it(dead: fl
 def test_the_horizon_stays_in_its_band_and_moves_at_its_rate_whatever_it_is_told() -> None:
     """A foreign or runaway measurement (0.99 s, then alternating) moves the local horizon at
     predictor.horizon_rate at most, and never out of predictor.horizon ± horizon_band."""
-    from rthm.loop import Estimation
+    from rthm.runtime.loop import Estimation
 
     cfg = moving_sine("predictor.horizon_source=measured")
     p = cfg.predictor
@@ -192,9 +192,9 @@ def test_the_estimation_service_refuses_an_actuator_message_from_the_future() ->
     """One message dated far ahead must not shadow the rig's own (an Inbox keeps the latest t)."""
     from test_groups import FakeSession
 
-    from rthm import messages
-    from rthm.bus import ServiceSettings
     from rthm.services.estimation import EstimationService
+    from rthm.transport import messages
+    from rthm.transport.bus import ServiceSettings
 
     cfg = moving_sine("predictor.horizon_source=measured")
     svc = EstimationService(ServiceSettings(rig="future"), cfg)

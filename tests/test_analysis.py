@@ -1,4 +1,4 @@
-"""Closed forms of rthm.analysis against direct evaluations and independent derivations."""
+"""Closed forms of rthm.results.analysis against direct evaluations and independent derivations."""
 
 import json
 import math
@@ -7,7 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rthm.analysis import (
+from rthm.blocks.predictor import polynomial_weights
+from rthm.config import RigConfig
+from rthm.results.analysis import (
     SUMMARY_FIELDS,
     analysis_figures,
     analysis_summary,
@@ -17,8 +19,6 @@ from rthm.analysis import (
     predictor_error,
     wheel_mass_mode,
 )
-from rthm.blocks.predictor import polynomial_weights
-from rthm.config import RigConfig
 
 LAG = RigConfig().motor_lag  # the default rig's motor lag [s]
 

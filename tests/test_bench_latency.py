@@ -16,8 +16,8 @@ from typing import Any
 import pytest
 from mcap.reader import make_reader
 
-from rthm import messages
-from rthm.bench_latency import (
+from rthm.logs.writer import LogWriter
+from rthm.tools.bench_latency import (
     RIG,
     STATE_VALUES,
     Children,
@@ -26,7 +26,7 @@ from rthm.bench_latency import (
     main,
     percentiles,
 )
-from rthm.logwriter import LogWriter
+from rthm.transport import messages
 
 P_KEYS = {"n", "p50", "p90", "p99", "p999", "max", "mean"}
 
@@ -163,7 +163,7 @@ def test_percentiles() -> None:
 
 
 def test_children_are_ended_by_pid_when_the_benchmark_fails(tmp_path: Path) -> None:
-    from rthm.bench_latency import _free_port
+    from rthm.tools.bench_latency import _free_port
 
     hub = f"tcp/127.0.0.1:{_free_port()}"
     with pytest.raises(RuntimeError, match="boom"), Children(tmp_path) as kids:

@@ -170,7 +170,7 @@ def test_an_unknown_sweep_metric_fails_before_the_grid_runs(
     flags: list[str], expected: str, tmp_path: Path, capsys: pytest.CaptureFixture[str],
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    from rthm import sweep
+    from rthm.tools import sweep
 
     runs: list[object] = []
     job = sweep._job

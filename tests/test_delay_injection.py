@@ -3,7 +3,7 @@
 Case I runs distributed on loopback as two launchers of one deployment: the rig host's launcher
 is the Zenoh router with rig, sensing, estimation, actuation and logger as its clients; the
 model host's substructure (and its launcher) reach the router only through a
-:class:`rthm.delayproxy.DelayProxy` in this process. Six runs of 34 s with 0, 10 and 25 ms
+:class:`rthm.tools.delayproxy.DelayProxy` in this process. Six runs of 34 s with 0, 10 and 25 ms
 each way (25 ms four times: adaptive and fixed horizon, twice), the step at ``STEP_AT``, and
 one of 34 s whose delay is stepped 0 → 10 → 25 ms at run time. Checked: the force
 reference's round trip grows by twice the injected delay, the substructure's horizon settles
@@ -30,7 +30,7 @@ import numpy as np
 import pytest
 
 from rthm.cases import resolve
-from rthm.delayproxy import DelayProxy
+from rthm.tools.delayproxy import DelayProxy
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.xdist_group("zenoh")]  # alone, after the rest
 
@@ -56,7 +56,7 @@ STEP_AT = 2.0
 
 
 def _fifo_allowed(priority: int) -> bool:
-    from rthm.bench_latency import fifo_allowed
+    from rthm.tools.bench_latency import fifo_allowed
 
     return fifo_allowed(priority)
 
@@ -334,7 +334,8 @@ def test_deployment_files_route_the_model_host_through_its_connect_endpoint(
     import tomllib
 
     from rthm.config import ConfigError
-    from rthm.launch import _service_file, load_deployment
+    from rthm.launcher.deployment import load_deployment
+    from rthm.launcher.launch import service_file
 
     root = Path(__file__).resolve().parents[1]
     dep = load_deployment(root / "deploy" / "local-delay.toml")
@@ -344,7 +345,7 @@ def test_deployment_files_route_the_model_host_through_its_connect_endpoint(
     config = resolve("hybrid_case1", [])[1]
     for host, service, endpoint in (("model", "substructure", "tcp/127.0.0.1:7448"),
                                     ("rig", "actuation", dep.hub)):
-        path = _service_file(tmp_path, service, dep, dep.hosts[host], config, 0.0, {})
+        path = service_file(tmp_path, service, dep, dep.hosts[host], config, 0.0, {})
         zenoh_table = tomllib.loads(path.read_text())["zenoh"]
         assert zenoh_table["connect"] == [endpoint] and zenoh_table["mode"] == "client"
     two = load_deployment(root / "deploy" / "two-host.toml")

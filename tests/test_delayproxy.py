@@ -1,4 +1,4 @@
-"""The user-space delay injector (rthm.delayproxy) with an echo server on loopback."""
+"""The user-space delay injector (rthm.tools.delayproxy) with an echo server on loopback."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from collections.abc import Iterator
 
 import pytest
 
-from rthm.delayproxy import DelayProxy, delivery_time, parse_address
+from rthm.tools.delayproxy import DelayProxy, delivery_time, parse_address
 
 # wall-clock timing: run with the other real-time tests, alone after the rest (make test)
 pytestmark = [pytest.mark.zenoh, pytest.mark.xdist_group("zenoh")]
@@ -211,7 +211,7 @@ def test_command_line_forwards_and_stops_on_sigterm(echo: EchoServer) -> None:
     with socket.create_server(("127.0.0.1", 0)) as probe:
         port = probe.getsockname()[1]
     proc = subprocess.Popen(
-        [sys.executable, "-m", "rthm.delayproxy", "--listen", f"127.0.0.1:{port}",
+        [sys.executable, "-m", "rthm.tools.delayproxy", "--listen", f"127.0.0.1:{port}",
          "--target", f"127.0.0.1:{echo.port}", "--delay", "0.004"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -233,7 +233,7 @@ def test_command_line_forwards_and_stops_on_sigterm(echo: EchoServer) -> None:
 
 def test_command_line_rejects_a_negative_delay() -> None:
     proc = subprocess.run(
-        [sys.executable, "-m", "rthm.delayproxy", "--listen", "127.0.0.1:0",
+        [sys.executable, "-m", "rthm.tools.delayproxy", "--listen", "127.0.0.1:0",
          "--target", "127.0.0.1:1", "--delay", "-1"], capture_output=True, text=True,
         timeout=30.0)
     assert proc.returncode == 2

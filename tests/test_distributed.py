@@ -18,11 +18,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rthm import messages as messages_module
-from rthm import mil
 from rthm.blocks import kpis
 from rthm.cases import resolve
-from rthm.logtools import read_log
+from rthm.logs.tools import read_log
+from rthm.runtime import mil
+from rthm.transport import messages as messages_module
 
 ROOT = Path(__file__).resolve().parents[1]
 RTHM = [sys.executable, "-m", "rthm.cli"]
@@ -198,7 +198,7 @@ def test_killing_the_substructure_drives_actuation_safe(tmp_path: Path) -> None:
     states = list(cmds.fields["state"])
     t_cmd = np.asarray(cmds.fields["t"], dtype=float)
     first_safe = next(i for i, s in enumerate(states) if s == "safe")
-    from rthm.bus import ServiceSettings
+    from rthm.transport.bus import ServiceSettings
 
     staleness = ServiceSettings().staleness
     period = 0.02
@@ -214,7 +214,7 @@ def test_killing_the_substructure_drives_actuation_safe(tmp_path: Path) -> None:
 def test_killing_the_logger_leaves_a_recoverable_file(tmp_path: Path) -> None:
     from mcap.reader import make_reader
 
-    from rthm.logtools import recover
+    from rthm.logs.tools import recover
 
     out = tmp_path / "run"
     proc = launch(tmp_path, free_port(), out, 30.0)
@@ -286,7 +286,7 @@ def test_malformed_payloads_on_every_input_stream_are_counted_and_harmless(
             counters = statuses[service]["inboxes"][stream]
             assert counters["bad"] == per_stream, (service, stream, counters)
     # the loop ran on: every motor command in the log is finite and inside the force window
-    from rthm.launch import read_valid
+    from rthm.launcher.collect import read_valid
 
     streams, bad = read_valid(sorted((out / "log").glob("run_*.mcap")))
     assert all(bad[s] == per_stream for s in report["sent"])  # the logger kept them, untouched
@@ -310,8 +310,8 @@ def test_a_hung_substructure_trips_the_staleness_limit(tmp_path: Path) -> None:
     """SIGSTOP: the process lives on and keeps its liveliness token until its lease expires;
     the actuation must not wait for that: its references go stale and it goes safe within one
     loop period after the staleness limit."""
-    from rthm.bus import ServiceSettings
-    from rthm.launch import read_valid
+    from rthm.launcher.collect import read_valid
+    from rthm.transport.bus import ServiceSettings
 
     out = tmp_path / "run"
     proc = launch(tmp_path, free_port(), out, 30.0)

@@ -198,7 +198,7 @@ def mutated_deployment(rng: np.random.Generator, base: dict[str, Any], i: int) -
 
 def test_100_fuzzed_deployments_are_refused_before_any_process_starts(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from rthm import launch
+    from rthm.launcher import launch
 
     started: list[str] = []
 
@@ -226,8 +226,8 @@ def test_100_fuzzed_deployments_are_refused_before_any_process_starts(
 
 def small_log(folder: Path) -> Path:
     """A finished MCAP segment of a short MIL run's streams, written by the logger's writer."""
-    from rthm import messages
-    from rthm.logwriter import LogWriter, run_metadata
+    from rthm.logs.writer import LogWriter, run_metadata
+    from rthm.transport import messages
 
     folder.mkdir(parents=True, exist_ok=True)
     with LogWriter(folder / "run", metadata=run_metadata(config_toml="")) as writer:

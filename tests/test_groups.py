@@ -1,5 +1,5 @@
-"""Several services in one process (rthm.bus.run_group, ``rthm service a+b+c``, deployments
-with ``"sensing+estimation+actuation"``) and service settings in deployment files."""
+"""Several services in one process (rthm.transport.bus.run_group, ``rthm service a+b+c``,
+deployments with ``"sensing+estimation+actuation"``) and service settings in deployment files."""
 
 from __future__ import annotations
 
@@ -17,11 +17,11 @@ from typing import Any, ClassVar
 import numpy as np
 import pytest
 
-from rthm import messages
-from rthm.bus import LocalBus, Service, ServiceSettings, ZenohSettings, run_group
 from rthm.cases import resolve
 from rthm.config import ConfigError
-from rthm.launch import load_deployment, service_settings
+from rthm.launcher.deployment import load_deployment, service_settings
+from rthm.transport import messages
+from rthm.transport.bus import LocalBus, Service, ServiceSettings, ZenohSettings, run_group
 
 ROOT = Path(__file__).resolve().parents[1]
 STATE = {"theta_e": 0.01, "x_us": 0.2, "force_meas": 3.0, "theta_M": 0.4, "period": 0.02}
@@ -72,7 +72,7 @@ def test_settings_tables_reach_the_services_under_the_command_line(tmp_path: Pat
     service file the launcher writes holds the result."""
     import tomllib
 
-    from rthm.launch import _service_file
+    from rthm.launcher.launch import service_file
 
     path = write(tmp_path, HEAD + '[hosts.local]\nservices = ["rig", "sensing", "estimation", '
                  '"substructure", "actuation", "logger"]\n'
@@ -87,7 +87,7 @@ def test_settings_tables_reach_the_services_under_the_command_line(tmp_path: Pat
                                  "safe_hold": 0.4}
     assert merged["logger"]["staleness"] == 0.5
     config = resolve("hybrid_case1")[1]
-    written = _service_file(tmp_path, "actuation", dep, dep.hosts["local"], config, 12.5,
+    written = service_file(tmp_path, "actuation", dep, dep.hosts["local"], config, 12.5,
                             merged)
     service = tomllib.loads(written.read_text())["service"]
     assert (service["priority"], service["staleness"], service["epoch"]) == (10, 0.3, 12.5)
@@ -204,8 +204,9 @@ def ended(services: list[Service], threads: list[threading.Thread]) -> None:
 def test_in_a_group_a_state_runs_estimation_and_actuation_in_the_publishers_thread() -> None:
     """Each state published into the group comes back as its motor command before deliver()
     returns, computed in the publishing thread, with the very numbers the blocks give."""
-    from rthm.loop import Actuation, Estimation, Measurement, initial_tension
+    from rthm.cases import initial_tension
     from rthm.rig.virtual import rest_position
+    from rthm.runtime.loop import Actuation, Estimation, Measurement
     from rthm.services.actuation import ActuationService
     from rthm.services.estimation import EstimationService
 
@@ -591,7 +592,7 @@ def test_case_one_runs_with_the_rig_side_loop_in_one_process(tmp_path: Path) -> 
     assert kpis["all_finite"]
     assert kpis["x_P_nrmse"] < 0.05
     assert kpis["command_delay"]["median"] < 0.02
-    from rthm.logtools import read_log
+    from rthm.logs.tools import read_log
 
     streams = read_log(sorted((out / "log").glob("*.mcap")))
     enabled = streams[f"rthm/rigside{port}/motor_cmd"].fields["enabled"]
@@ -605,5 +606,5 @@ def test_tight_timers_sets_a_one_nanosecond_timer_slack() -> None:
     read = "print(open('/proc/self/timerslack_ns').read().strip())"
     slack = [int(subprocess.run([sys.executable, "-c", f"{pre}{read}"], capture_output=True,
                                 text=True, timeout=60, check=True).stdout)
-             for pre in ("", "from rthm.bus import tight_timers; tight_timers(); ")]
+             for pre in ("", "from rthm.transport.bus import tight_timers; tight_timers(); ")]
     assert slack[0] != 1 and slack[1] == 1

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from rthm.config import Config, ConfigError
-from rthm.launch import check_ports, load_deployment
+from rthm.launcher.deployment import check_ports, load_deployment
 from rthm.rig.emulated import EmulatedRig, Fault
 from rthm.rig.hardware import (
     VIRTUAL,
@@ -221,7 +221,7 @@ def test_fault_schedule_parsing() -> None:
 def test_the_cause_a_dying_service_names_is_its_error_not_a_later_warning() -> None:
     """A driver's warning while the rig shuts down (a late answer it discarded) must not hide
     the fault the launcher reports; a traceback's last line names the exception."""
-    from rthm.launch import cause_line
+    from rthm.launcher.launch import cause_line
 
     fault = "2026-12-17 22:13:51,000 rig ERROR rig: hardware fault: no frame (DI written)"
     log = ["2026-12-17 22:13:50,100 rig WARNING a warning before", fault,

@@ -17,10 +17,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rthm import mil
 from rthm.blocks import kpis
 from rthm.cases import resolve
-from rthm.logtools import read_log
+from rthm.logs.tools import read_log
+from rthm.runtime import mil
 
 ROOT = Path(__file__).resolve().parents[1]
 RTHM = [sys.executable, "-m", "rthm.cli"]
@@ -96,7 +96,7 @@ def test_only_the_hardware_table_differs_from_the_virtual_deployment(tmp_path: P
     [hardware] table, nothing else."""
     import tomllib
 
-    from rthm.launch import load_deployment
+    from rthm.launcher.deployment import load_deployment
 
     path = deployment(tmp_path, 7447)
     hw = tomllib.loads(path.read_text())

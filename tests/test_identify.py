@@ -17,13 +17,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rthm import identify, mil
-from rthm.analysis import analysis_summary
 from rthm.cases import resolve
 from rthm.config import ConfigError, RigConfig
-from rthm.identify_cli import add_parser
-from rthm.output import write_csv, write_run
+from rthm.results.analysis import analysis_summary
+from rthm.results.output import write_csv, write_run
 from rthm.rig.virtual import VirtualRig
+from rthm.runtime import mil
+from rthm.tools import identify
+from rthm.tools.identify_cli import add_parser
 
 NO_FRICTION = ["rig.friction_coulomb=0", "rig.friction_viscous=0"]
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 from test_distributed import free_port, service_pid, wait_for_rig_time
 
-from rthm.bus import SHUTDOWN_MARGIN, ServiceSettings
+from rthm.transport.bus import SHUTDOWN_MARGIN, ServiceSettings
 
 RTHM = [sys.executable, "-m", "rthm.cli"]
 SERVICES = ("rig", "sensing", "estimation", "substructure", "actuation", "logger")
@@ -90,7 +90,7 @@ def test_a_sigkilled_launcher_leaves_no_service_and_a_disabled_drive(tmp_path: P
     rig_log = (out / "logs" / "rig.log").read_text()
     assert "drive disabled (shutdown)" in rig_log, rig_log[-2000:]
     assert "the launcher (pid" in (out / "logs" / "actuation.log").read_text()
-    from rthm.logtools import read_log
+    from rthm.logs.tools import read_log
 
     streams = read_log(sorted((out / "log").glob("run_*.mcap")))  # closed, readable
     sense = next(v for k, v in streams.items() if k.endswith("/sense"))
@@ -132,7 +132,7 @@ def test_repeated_signals_never_cut_the_clean_up_short(
     assert "interrupted" in stderr
     import json
 
-    from rthm.logtools import read_log
+    from rthm.logs.tools import read_log
 
     # the launcher stopped the actuation first: its safe hold, then the disable, logged
     streams = read_log(sorted((out / "log").glob("run_*.mcap")))
@@ -203,7 +203,7 @@ def test_a_full_disk_stops_the_test_names_the_cause_and_reports_what_was_logged(
         finally:
             if proc.poll() is None:
                 proc.kill()
-        from rthm.launch import read_valid
+        from rthm.launcher.collect import read_valid
 
         streams, _ = read_valid(sorted(log_dir.glob("run_*.mcap")))  # unfinished: recovered
         last_logged = max(float(streams[s]["t"].max()) for s in ("sense", "state", "motor_cmd"))

@@ -26,8 +26,8 @@ from mcap.reader import make_reader
 from scipy import io as sio
 
 from rthm.config import ConfigError
-from rthm.logtools import add_parser, export, read_log, read_metadata, recover, stream_names
-from rthm.logwriter import GAPS_KEY, LogWriter, run_metadata, segment_path
+from rthm.logs.tools import add_parser, export, read_log, read_metadata, recover, stream_names
+from rthm.logs.writer import GAPS_KEY, LogWriter, run_metadata, segment_path
 
 T0_NS = 1_700_000_000_000_000_000  # receive times: a made-up wall clock [ns]
 STATE = "rthm/lab1/state"
@@ -159,7 +159,7 @@ def test_rotation_gives_valid_segments_read_back_in_order(tmp_path: Path,
 KILL_SCRIPT = """
 import os, signal, sys
 import msgpack
-from rthm.logwriter import LogWriter
+from rthm.logs.writer import LogWriter
 stem, n, mode = sys.argv[1], int(sys.argv[2]), sys.argv[3]
 w = LogWriter(stem, metadata={"config": "x = 1"}, drain_interval=0.0, fsync_interval=0.0)
 def send(i):

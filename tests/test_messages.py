@@ -10,7 +10,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from rthm import messages
+from rthm.transport import messages
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))

@@ -16,14 +16,14 @@ from typing import Any
 import numpy as np
 import pytest
 
-from rthm import mil
 from rthm.cases import resolve
 from rthm.rig.emulated import motion_controller_emulator
 from rthm.rig.faulhaber import FaulhaberMCBL
 from rthm.rig.faulhaber_emulator import FaulhaberEmulator
 from rthm.rig.interface import MotorBackend
 from rthm.rig.virtual import VirtualRig
-from rthm.rigcheck import CommandTime, TimedMotor
+from rthm.runtime import mil
+from rthm.tools.rigcheck import CommandTime, TimedMotor
 
 KPIS = ("force_mse", "force_nrmse", "force_peak_error", "x_P_nrmse", "x_N_nrmse",
         "psd_ratio_low_mode", "psd_ratio_high_mode")

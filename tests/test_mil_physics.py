@@ -8,9 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from rthm import mil
-from rthm.analysis import delay_damping
 from rthm.cases import resolve
+from rthm.results.analysis import delay_damping
+from rthm.runtime import mil
 
 QUIET = [
     "rig.bridge_noise=0", "rig.us_noise=0", "rig.us_outlier_prob=0", "rig.vib_amplitudes=[0,0]",

@@ -2,7 +2,7 @@
 
 Namespace A (10.231.X.1) is the rig host: its launcher is the Zenoh router and runs rig,
 sensing, estimation, actuation and logger as clients. Namespace B (10.231.X.2) is the model
-host: the substructure and its launcher connect to a :mod:`rthm.delayproxy` on B's loopback,
+host: the substructure and its launcher connect to a :mod:`rthm.tools.delayproxy` on B's loopback,
 which forwards over the veth pair to A's router, adding 10 ms each way. Case I for 30 s; both
 launchers must exit 0 and the rig host must write the report and finite KPIs. Needs root and
 ``ip netns``; skipped with the reason otherwise. The namespaces (and with them the veth pair)
@@ -131,7 +131,7 @@ def test_two_hosts_in_network_namespaces_through_the_delay_proxy(
         return p
 
     try:
-        proxy = start(ns.b, "rthm.delayproxy", "--listen", f"127.0.0.1:{PROXY_PORT}",
+        proxy = start(ns.b, "rthm.tools.delayproxy", "--listen", f"127.0.0.1:{PROXY_PORT}",
                       "--target", f"{ns.addr_a}:{ROUTER_PORT}", "--delay", str(DELAY))
         assert proxy.stdout is not None
         banner = proxy.stdout.readline()  # printed once it listens

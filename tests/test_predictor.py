@@ -196,7 +196,7 @@ def test_estimation_predicts_on_the_actual_times_when_a_sample_is_late_or_missin
     then still predicted exactly (degree-3 fit of a cubic) on both paths; the fixed weights,
     which take the samples as evenly spaced, would miss it by far."""
     from rthm.cases import resolve
-    from rthm.loop import Estimation, Measurement
+    from rthm.runtime.loop import Estimation, Measurement
 
     _, cfg = resolve("hybrid_case1", ["observer.bias_enabled=false"])
     T = cfg.loop.period

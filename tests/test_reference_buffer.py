@@ -1,4 +1,4 @@
-"""The actuation's reference buffer: a steady age whatever the network does (rthm.loop)."""
+"""The actuation's reference buffer: a steady age whatever the network does (rthm.runtime.loop)."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from rthm import mil
 from rthm.cases import resolve
-from rthm.loop import ReferenceBuffer
+from rthm.runtime import mil
+from rthm.runtime.loop import ReferenceBuffer
 
 T = 0.02
 

@@ -3,7 +3,7 @@
 Acceptance ("Real hardware"): a replay with unchanged parameters reproduces the recorded
 estimates exactly (bit for bit: the MIL writes ``%.17g``, msgpack keeps float64); with another
 predictor horizon it produces a different KPI, printed and in ``replay_kpis.json``. Recordings:
-MIL run directories, and MCAP logs written with :class:`rthm.logwriter.LogWriter` in the
+MIL run directories, and MCAP logs written with :class:`rthm.logs.writer.LogWriter` in the
 services' schemas by a loop that calls the stages in the services' order.
 """
 
@@ -19,13 +19,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rthm import messages, mil, replay
-from rthm.cases import resolve
+from rthm.cases import initial_tension, resolve
 from rthm.config import Config, ConfigError, to_toml
-from rthm.logwriter import LogWriter, run_metadata
-from rthm.loop import Actuation, Estimation, NumericalSubstructure, Sensing, initial_tension
-from rthm.output import write_run
+from rthm.logs.writer import LogWriter, run_metadata
+from rthm.results.output import write_run
 from rthm.rig.virtual import VirtualRig
+from rthm.runtime import mil
+from rthm.runtime.loop import Actuation, Estimation, NumericalSubstructure, Sensing
+from rthm.tools import replay
+from rthm.transport import messages
 
 ESTIMATES = ("theta_w", "theta_w_pred", "x_P_hat", "force_hat", "horizon")
 

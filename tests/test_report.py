@@ -8,8 +8,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 
-from rthm.report import write_report
-from rthm.result import RunResult
+from rthm.results.report import write_report
+from rthm.runtime.result import RunResult
 
 FS = 50.0
 UNITS = {

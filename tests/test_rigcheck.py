@@ -16,9 +16,9 @@ from pathlib import Path
 
 import pytest
 
-from rthm import rigcheck
 from rthm.config import Config, ConfigError
-from rthm.rigcheck import EmulatedRig, HardwareConfig, hardware_from_dict
+from rthm.tools import rigcheck
+from rthm.tools.rigcheck import EmulatedRig, HardwareConfig, hardware_from_dict
 
 QUANTUM = 2.0 * math.pi / (3000 * 43.0)
 

@@ -10,11 +10,11 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
-from rthm import mil
 from rthm.cases import CASES, resolve
 from rthm.config import Config, RigConfig
-from rthm.result import RunResult
 from rthm.rig.virtual import VirtualRig, calibration_of
+from rthm.runtime import mil
+from rthm.runtime.result import RunResult
 
 #: Largest slack-wire fraction accepted in the aggressive run (≈ 10 % with seed 1: the
 #: over-predicted wheel angle and the speed-limited motor let the wire go slack in the troughs).

@@ -15,12 +15,13 @@ import pytest
 from test_distributed import free_port, wait_for_rig_time
 from test_groups import FakeSession
 
-from rthm import messages
-from rthm.bus import ServiceSettings
 from rthm.cases import resolve
 from rthm.config import ConfigError
-from rthm.launch import load_deployment, read_valid
-from rthm.security import READS, SERVICE_ROLES, access_policy, check_folder, make_certs
+from rthm.launcher.collect import read_valid
+from rthm.launcher.deployment import load_deployment
+from rthm.transport import messages
+from rthm.transport.bus import ServiceSettings
+from rthm.transport.security import READS, SERVICE_ROLES, access_policy, check_folder, make_certs
 
 ROOT = Path(__file__).resolve().parent
 RTHM = [sys.executable, "-m", "rthm.cli"]

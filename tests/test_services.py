@@ -110,8 +110,8 @@ def test_more_signals_never_cut_the_actuations_safe_hold_short(tmp_path: Path) -
 
     import zenoh
 
-    from rthm import messages
-    from rthm.bus import ZenohSettings
+    from rthm.transport import messages
+    from rthm.transport.bus import ZenohSettings
 
     port = free_port()
     rig = f"hurry{port}"

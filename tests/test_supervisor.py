@@ -25,12 +25,13 @@ from typing import Any
 import pytest
 from test_groups import FakeSession
 
-from rthm import messages, mil
-from rthm.bus import ServiceSettings
 from rthm.cases import resolve
 from rthm.config import Config
-from rthm.loop import Estimate
-from rthm.supervisor import Supervisor
+from rthm.runtime import mil
+from rthm.runtime.loop import Estimate
+from rthm.runtime.supervisor import Supervisor
+from rthm.transport import messages
+from rthm.transport.bus import ServiceSettings
 
 STALE = 0.31
 HOLD = 0.2

@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rthm import mil
 from rthm.cases import CASES, resolve
 from rthm.config import MAX_DT_OMEGA, MIN_SAMPLES, ConfigError, RigConfig, load_toml
 from rthm.rig.virtual import VirtualRig
+from rthm.runtime import mil
 
 
 @pytest.mark.parametrize(
@@ -174,7 +174,7 @@ def test_an_unreadable_case_file_is_one_line(tmp_path: Path) -> None:
 
 def test_the_minimum_load_bound_matches_the_load_signal() -> None:
     """The bound validated against force_min is the lowest value the load case takes."""
-    from rthm.loop import load_signal
+    from rthm.cases import load_signal
 
     for case, overrides in [
         ("fixed_sine", []), ("fixed_chirp", []), ("decay_following", []),

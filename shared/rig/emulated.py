@@ -292,8 +292,7 @@ def _link(link: str | None, target: str) -> None:
 
 def cmd_emulate_rig(args: argparse.Namespace) -> int:
     """Run until SIGINT/SIGTERM; print the [hardware] table on stdout."""
-    from rthm.cases import resolve
-    from rthm.loop import initial_tension
+    from rthm.cases import initial_tension, resolve
 
     try:
         faults = tuple(Fault.parse(text) for text in args.fault)

@@ -26,9 +26,10 @@ TABLE_12_1_F = [0.1, 0.5, 1.0, 2.0, 3.0]
 
 
 def main(args: argparse.Namespace) -> int:
-    from rthm import mil, sweep
     from rthm.blocks.baseline import CoupledBaseline
     from rthm.cases import resolve
+    from rthm.runtime import mil
+    from rthm.tools import sweep
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -18,9 +18,9 @@ import matplotlib
 import numpy as np
 
 from rthm import __version__
-from rthm.analysis import SUMMARY_FIELDS, analysis_figures, analysis_summary
 from rthm.blocks.kpis import lowpass, psd_peaks, welch_psd
-from rthm.result import RunResult
+from rthm.results.analysis import SUMMARY_FIELDS, analysis_figures, analysis_summary
+from rthm.runtime.result import RunResult
 
 matplotlib.use("Agg")  # files only, no display
 import matplotlib.pyplot as plt
@@ -411,7 +411,7 @@ def write_report(result: RunResult, out_dir: Path) -> Path:
     low-passed at 10 Hz, force_true; x_P and x_N against the baseline), ``force_error.png``
     (force_ref − low-passed force_meas, its rms), ``psd.png`` (Welch PSD of x_P against the
     baseline, or of the force in fixed-mass modes, baseline peaks marked) and the analysis figures
-    ``bode.png``, ``predictor.png``, ``damping.png`` (``rthm.analysis``).
+    ``bode.png``, ``predictor.png``, ``damping.png`` (``rthm.results.analysis``).
 
     Parameters
     ----------

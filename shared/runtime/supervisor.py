@@ -30,8 +30,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from rthm.cases import initial_tension
 from rthm.config import Config
-from rthm.loop import Actuation, Estimate, initial_tension
+from rthm.runtime.loop import Actuation, Estimate
 
 STALENESS = 0.5  # s: the oldest force reference (and estimate) acted on (rides out the
 # scheduling stalls of a loaded 2-core host; the feedforward's wheel angle stays live)

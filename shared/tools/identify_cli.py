@@ -1,6 +1,6 @@
 """``rthm identify``: rig identification from a CSV file or a run directory (a thin shell).
 
-Each subcommand reads its columns, calls one pure function of :mod:`rthm.identify`, prints the
+Each subcommand reads its columns, calls one pure function of :mod:`rthm.tools.identify`, prints the
 result with its standard error, writes ``identify_<kind>.json`` and ``identify_<kind>.png`` (data
 against fit) and, with ``--write-config FILE``, puts the result into a rig configuration file:
 
@@ -32,8 +32,8 @@ from typing import Any
 
 import numpy as np
 
-from rthm import identify
 from rthm.config import Config, ConfigError
+from rthm.tools import identify
 
 __all__ = ["add_parser", "read_columns"]
 
@@ -372,7 +372,7 @@ def add_parser(subparsers: Any) -> None:
     """
     p = subparsers.add_parser(
         "identify", help="identify rig parameters from a CSV or a run directory",
-        description="Identify rig parameters with their standard errors (rthm.identify).",
+        description="Identify rig parameters with their standard errors (rthm.tools.identify).",
     )
     sub = p.add_subparsers(dest="kind", required=True)
 

@@ -1,7 +1,7 @@
 """``rthm bench latency``: latency and loss of the bus on loopback, as figures, not pass/fail.
 
 Every measurement runs its publishers and subscribers as separate OS processes
-(``python -m rthm.bench_latency SPEC.json``) in the embedded default of DESIGN §5: peer mode,
+(``python -m rthm.tools.bench_latency SPEC.json``) in the embedded default of DESIGN §5: peer mode,
 multicast scouting off, explicit ``tcp/127.0.0.1`` endpoints (one hub port per measurement,
 picked free at its start; the other processes listen on an ephemeral port and connect to the
 hub, retrying every 50–200 ms, so a measurement's processes all start at once). Every child
@@ -12,8 +12,8 @@ processes of one host share, so one-way times need no clock sync.
 1. **Hop** (``hop``): one publisher process, one subscriber process. The rthm path stamps
    ``t = now``, ``messages.encode``\\ s a ``state`` message, puts it with the services' publisher
    options (``express=True``, ``CongestionControl.BLOCK``); the subscriber's callback hands the
-   payload to an :class:`~rthm.messages.Inbox` (decode + validate) and takes the time after it.
-   The raw path puts the same payload bytes, pre-encoded, with only the 8 bytes of ``t``
+   payload to an :class:`~rthm.transport.messages.Inbox` (decode + validate) and takes the time
+   after it. The raw path puts the same payload bytes, pre-encoded, with only the 8 bytes of ``t``
    patched in place (``struct``), with the same options, and reads ``t`` back with ``struct``:
    Zenoh without the codec. Both paths time their own part alike (a clock read before it and
    after it, inside the measured span: encode / patch on the publisher, Inbox.put / unpack of
@@ -22,18 +22,18 @@ processes of one host share, so one-way times need no clock sync.
    of each are dropped. Latency = receive time − ``t``.
 2. **Loop** (``loop``, at 100 Hz and 1 kHz, in the layouts of ``Plan.loops``): a logger, an
    estimation, an actuation and a sensing process, or a logger and one process running
-   sensing, estimation and actuation (``colocated``: :func:`rthm.bus.run_group`, the stages
-   handing messages to each other in-process), optionally at a SCHED_FIFO priority (measured
+   sensing, estimation and actuation (``colocated``: :func:`rthm.transport.bus.run_group`, the
+   stages handing messages to each other in-process), optionally at a SCHED_FIFO priority (measured
    only where the system grants it). Estimation and actuation are the **real services**
    (:class:`rthm.services.estimation.EstimationService`,
    :class:`rthm.services.actuation.ActuationService`: their Inboxes, the real
-   :class:`rthm.loop.Estimation` and :class:`rthm.loop.Actuation` blocks, their publishers),
-   the logger is the real :class:`rthm.services.logger.LoggerService` (LogWriter on
+   :class:`rthm.runtime.loop.Estimation` and :class:`rthm.runtime.loop.Actuation` blocks, their
+   publishers), the logger is the real :class:`rthm.services.logger.LoggerService` (LogWriter on
    ``rthm/<rig>/**``); each is subclassed only to signal readiness and to write its counters
    on close. Sensing is a stand-in for the rig and sensing services: it publishes ``state``
-   (a resting rig's values) at the absolute deadlines of :class:`rthm.bus.Deadlines`, arms the
-   actuation once its ``motor_cmd`` comes back (armed, the actuation runs the force controller
-   on every ``predicted``), lets the chain settle, then measures the layout's window:
+   (a resting rig's values) at the absolute deadlines of :class:`rthm.transport.bus.Deadlines`,
+   arms the actuation once its ``motor_cmd`` comes back (armed, the actuation runs the force
+   controller on every ``predicted``), lets the chain settle, then measures the layout's window:
    for each sample, its ``motor_cmd`` (which echoes the sample's ``t``) arrival time − the
    sample's deadline. A sample with no ``motor_cmd`` is *unanswered* (a stage conflated two
    samples, or a message was lost); ``seq`` gaps are counted by each stage's Inbox and by the
@@ -43,7 +43,7 @@ processes of one host share, so one-way times need no clock sync.
    publisher processes into a logger process (the real LoggerService). ``published`` is what
    the sources actually put (a source that overruns skips ticks, as :class:`Deadlines` does;
    ``planned`` is the nominal count). The MCAP is read back with
-   :func:`rthm.logtools.read_log`; ``lost = published − logged`` per stream.
+   :func:`rthm.logs.tools.read_log`; ``lost = published − logged`` per stream.
 
 Outputs in ``--out``: ``latency.json``, ``latency.md`` (the printed table and summary),
 ``latency.png`` (histograms) and, under ``latency/``, each measurement's working folder (child
@@ -105,7 +105,7 @@ from typing import IO, Any
 
 import numpy as np
 
-from rthm.bus import Service, ZenohSettings
+from rthm.transport.bus import Service, ZenohSettings
 
 RIG = "bench"
 STARTUP = 60.0  # bound on a child's start: imports, joining the hub, matching [s]
@@ -127,7 +127,7 @@ class Plan:
     hop_rate: float = 500.0  # both paths together: each gets half
     # (rate [Hz], measured window [s], layout, SCHED_FIFO priority): "separate" runs sensing,
     # estimation and actuation as three processes, "colocated" as one
-    # (sensing+estimation+actuation, rthm.bus.run_group); a priority > 0 is measured only
+    # (sensing+estimation+actuation, rthm.transport.bus.run_group); a priority > 0 is measured only
     # where the system grants it
     loops: tuple[tuple[float, float, str, int], ...] = (
         (100.0, 20.0, "separate", 0), (1000.0, 10.0, "separate", 0),
@@ -164,7 +164,7 @@ def percentiles(samples: Sequence[float] | np.ndarray) -> dict[str, float]:
 def count_logged(files: Iterable[str | Path], keys: Sequence[str]) -> dict[str, dict[str, int]]:
     """Messages per key in finished MCAP segments: ``{key: {"logged", "distinct"}}``, where
     ``distinct`` counts distinct ``sequence`` values (``logged − distinct`` are duplicates)."""
-    from rthm.logtools import read_log
+    from rthm.logs.tools import read_log
 
     streams = read_log(list(files))
     out: dict[str, dict[str, int]] = {}
@@ -188,7 +188,7 @@ def logger_loss(published: dict[str, int], counts: dict[str, dict[str, int]]) ->
 def codec_costs(n: int = 20000) -> dict[str, float]:
     """In-process cost of ``messages.encode`` and ``Inbox.put`` of one ``state`` message [s]
     (the fastest of 10 blocks of ``n/10`` calls, per call)."""
-    from rthm import messages
+    from rthm.transport import messages
 
     block = max(n // 10, 1)
     payload = messages.encode("state", seq=1, t=1.0, **STATE_VALUES)
@@ -235,7 +235,7 @@ def _jsonable(obj: Any) -> Any:
 
 
 class Children:
-    """The child processes of one measurement, each ``python -m rthm.bench_latency SPEC``.
+    """The child processes of one measurement, each ``python -m rthm.tools.bench_latency SPEC``.
 
     A child touches its ``ready`` file once it is subscribed and writes its ``result`` file
     before it exits. Leaving the ``with`` block ends every child still running by its PID:
@@ -267,7 +267,7 @@ class Children:
         self._logs[name] = open(self._path(name, "log"), "wb")  # closed by close()
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         self.procs[name] = subprocess.Popen(
-            [sys.executable, "-m", "rthm.bench_latency", str(spec_path)],
+            [sys.executable, "-m", "rthm.tools.bench_latency", str(spec_path)],
             stdin=subprocess.DEVNULL, stdout=self._logs[name], stderr=subprocess.STDOUT, env=env,
         )
 
@@ -367,8 +367,8 @@ def _hop_subscriber(spec: dict[str, Any]) -> int:
     """Subscribes the rthm and the raw key; records receive time − t for each message."""
     import zenoh
 
-    from rthm import messages
-    from rthm.bus import RigClock, install_signal_handlers
+    from rthm.transport import messages
+    from rthm.transport.bus import RigClock, install_signal_handlers
 
     stop = threading.Event()
     install_signal_handlers(stop)
@@ -432,8 +432,8 @@ def _hop_publisher(spec: dict[str, Any]) -> int:
     """Alternates the rthm path (encode + put) and the raw path (patched bytes + put)."""
     import zenoh
 
-    from rthm import messages
-    from rthm.bus import Deadlines, RigClock, install_signal_handlers
+    from rthm.transport import messages
+    from rthm.transport.bus import Deadlines, RigClock, install_signal_handlers
 
     stop = threading.Event()
     install_signal_handlers(stop)
@@ -498,7 +498,7 @@ def _loop_config(rate: float) -> Any:
 
 
 def _service_args(spec: dict[str, Any]) -> tuple[Any, Any]:
-    from rthm.bus import ServiceSettings
+    from rthm.transport.bus import ServiceSettings
 
     settings = ServiceSettings(rig=spec["rig"], epoch=float(spec["epoch"]),
                                out=spec.get("out", "."), zenoh=_zenoh_settings(spec),
@@ -560,9 +560,9 @@ def _loop_logger(spec: dict[str, Any]) -> Service:
 
 
 def _loop_sensing(spec: dict[str, Any]) -> Service:
-    from rthm.bus import Deadlines, Service
-    from rthm.loop import initial_tension
+    from rthm.cases import initial_tension
     from rthm.rig.interface import rest_position
+    from rthm.transport.bus import Deadlines, Service
 
     class Sensing(Service):
         """Stand-in for the rig and sensing services (see the module docstring)."""
@@ -662,9 +662,10 @@ def _loop_sensing(spec: dict[str, Any]) -> Service:
 
 
 def _loop_rigside(spec: dict[str, Any]) -> int:
-    """Sensing stand-in, estimation and actuation in one process (:func:`rthm.bus.run_group`);
-    the stand-in ends the group when its measurement is done."""
-    from rthm.bus import run_group
+    """Sensing stand-in, estimation and actuation in one process
+    (:func:`rthm.transport.bus.run_group`); the stand-in ends the group when its measurement is
+    done."""
+    from rthm.transport.bus import run_group
 
     members = [_SERVICES[m["role"]](m) for m in spec["members"]]
     return run_group(members)
@@ -674,8 +675,8 @@ def _log_source(spec: dict[str, Any]) -> int:
     """Publishes ``state`` messages on several keys at one rate, one ``seq`` per key."""
     import zenoh
 
-    from rthm import messages
-    from rthm.bus import Deadlines, RigClock, install_signal_handlers
+    from rthm.transport import messages
+    from rthm.transport.bus import Deadlines, RigClock, install_signal_handlers
 
     stop = threading.Event()
     install_signal_handlers(stop)
@@ -728,7 +729,7 @@ _ROLES: dict[str, Callable[[dict[str, Any]], int]] = {
 
 
 def child_main(argv: Sequence[str]) -> int:
-    """``python -m rthm.bench_latency SPEC.json``: run one child role."""
+    """``python -m rthm.tools.bench_latency SPEC.json``: run one child role."""
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(message)s")
     spec = json.loads(Path(argv[0]).read_text())
     role = _ROLES.get(spec.get("role", ""))
@@ -824,7 +825,7 @@ def measure_loop(plan: Plan, rate: float, duration: float, work: Path, *,
         logger = kids.result("logger")["stats"]
     latency = np.asarray(sensing["latency"], dtype=float)
     t0, t1 = sensing["window"]
-    from rthm.logtools import read_log
+    from rthm.logs.tools import read_log
 
     streams = read_log(logger["files"])
     in_window: dict[str, int] = {}  # distinct sample times t of the measured window

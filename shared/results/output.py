@@ -23,7 +23,7 @@ import numpy as np
 from scipy import io as sio
 
 from rthm.config import ConfigError, to_toml
-from rthm.result import RunResult
+from rthm.runtime.result import RunResult
 
 MEANING = {
     "t": "sample time on the rig clock",
@@ -127,6 +127,39 @@ def write_run(result: RunResult, out: Path, *, report: bool = True) -> Path | No
     )
     if not report:
         return None
-    from rthm.report import write_report
+    from rthm.results.report import write_report
 
     return write_report(result, out)
+
+
+def summary_lines(kpis: dict[str, Any]) -> list[str]:
+    """The KPI lines a run prints at its end (``rthm run``, ``rthm launch``)."""
+    lines = []
+
+    def add(label: str, value: Any, fmt: str = "{:.4g}", unit: str = "") -> None:
+        if isinstance(value, int | float) and not isinstance(value, bool):
+            lines.append(f"  {label:<34} {fmt.format(value)} {unit}".rstrip())
+
+    add("force MSE (12.1)", kpis.get("force_mse"), unit="N^2")
+    add("force NRMSE", kpis.get("force_nrmse"))
+    rths = kpis.get("rths") or {}
+    add("force delay J1 (cross-correlation)", rths.get("J1"), unit="s")
+    add("x_P NRMSE vs baseline", kpis.get("x_P_nrmse"))
+    add("x_N NRMSE vs baseline", kpis.get("x_N_nrmse"))
+    for ratio in kpis.get("psd_peak_ratios") or []:
+        add(f"x_P PSD peak ratio at {ratio['freq']:.3f} Hz", ratio.get("ratio"))
+    decay = kpis.get("decay") or {}
+    if decay:
+        if decay.get("overdamped"):
+            lines.append(f"  {'decay':<34} over-damped ({decay.get('n_peaks')} peaks)")
+        add("decay damping ratio (A.2)", decay.get("zeta"))
+        add("decay natural frequency", decay.get("f0"), unit="Hz")
+    delay = kpis.get("actuator_delay") or {}
+    if delay.get("windows"):
+        add(f"actuator delay (measured, horizon {delay.get('source')})",
+            1e3 * delay["delay"], fmt="{:.1f}", unit="ms")
+    add("wire tension min", kpis.get("wire_tension_min"), unit="N")
+    add("wire tension max", kpis.get("wire_tension_max"), unit="N")
+    timing = kpis.get("timing") or {}
+    add("real-time factor", timing.get("real_time_factor"), fmt="{:.0f}", unit="x")
+    return lines

@@ -28,7 +28,7 @@ REANCHOR = 50  # messages refused in a row after which a receiver without the ri
 #                re-learns the sender's clock from them
 MAX_GAP = 100_000  # a seq jump larger than this counts as one gap
 
-log = logging.getLogger("rthm.messages")
+log = logging.getLogger("rthm.transport.messages")
 
 
 class DecodeError(ValueError):
@@ -439,7 +439,7 @@ def documentation() -> str:
     out = [
         "# Messages",
         "",
-        "Generated from `rthm.messages` (`rthm messages docs`); a test keeps it in sync.",
+        "Generated from `rthm.transport.messages` (`rthm messages docs`); a test keeps it in sync.",
         "",
         "Every stream is published on the key expression `rthm/<rig>/<stream>`, where `<rig>`",
         "names the rig (several rigs and tests can share one Zenoh network). A payload is a",

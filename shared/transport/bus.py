@@ -1,8 +1,8 @@
 """Zenoh plumbing shared by every service: settings, one session, liveliness, status, loop.
 
 A service is a thin adapter (STYLE 5): Zenoh callbacks decode and store into an
-:class:`~rthm.messages.Inbox` (STYLE 8); the service's own loop reads, steps its blocks and
-publishes. One session per process, always closed (DESIGN §5); publishers are declared once;
+:class:`~rthm.transport.messages.Inbox` (STYLE 8); the service's own loop reads, steps its blocks
+and publishes. One session per process, always closed (DESIGN §5); publishers are declared once;
 SIGINT/SIGTERM set an event and the service makes its output safe, undeclares and closes within
 ``stop_timeout``; further signals never cut that short, and a shutdown that overruns ends
 in :meth:`Service.last_words` (the actuation's disable) and an exit. A process started by a
@@ -32,10 +32,10 @@ from typing import Any
 import msgpack
 import zenoh
 
-from rthm import messages
 from rthm.config import Config, ConfigError, from_dict
+from rthm.transport import messages
 
-log = logging.getLogger("rthm.bus")
+log = logging.getLogger("rthm.transport.bus")
 
 SERVICE_NAMES = ("rig", "sensing", "estimation", "substructure", "actuation", "logger")
 
@@ -54,15 +54,15 @@ class ZenohSettings:
     connect: tuple[str, ...] = ()
     lease: float = 1.0
     connect_timeout: float = 5.0
-    # mutual TLS (rthm.security): the lab CA and this session's certificate and key; empty:
-    # plain TCP (the loopback default)
+    # mutual TLS (rthm.transport.security): the lab CA and this session's certificate and key;
+    # empty: plain TCP (the loopback default)
     tls_ca: str = ""
     tls_cert: str = ""
     tls_key: str = ""
 
     def zenoh_config(self, *, access_control: dict[str, Any] | None = None) -> zenoh.Config:
         """The session's configuration; ``access_control`` (a router's policy,
-        :func:`rthm.security.access_policy`) is enforced on every message crossing it."""
+        :func:`rthm.transport.security.access_policy`) is enforced on every message crossing it."""
         c = zenoh.Config()
         if self.tls_cert:
             c.insert_json5("transport/link/tls", json.dumps({
@@ -246,7 +246,7 @@ class LocalBus:
 
     def deliver(self, stream: str, msg: dict[str, Any],
                 send: Callable[[], None] | None = None) -> None:
-        """Hand ``msg`` (validated by :func:`rthm.messages.message`, shared read-only) to
+        """Hand ``msg`` (validated by :func:`rthm.transport.messages.message`, shared read-only) to
         every registered Inbox of ``stream``, run the members' steps, then call ``send``
         (the Zenoh put).
 

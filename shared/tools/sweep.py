@@ -86,7 +86,7 @@ def check_metrics(kpis: dict[str, Any], metrics: Sequence[str], *, mode: str) ->
 
 
 def _job(args: tuple[Config, str]) -> dict[str, Any]:
-    from rthm import mil
+    from rthm.runtime import mil
 
     config, case = args
     return mil.run(config, case=case).kpis

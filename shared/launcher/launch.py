@@ -1,21 +1,7 @@
 """``rthm launch``: start a deployment's services on this host, run a case, collect outputs.
 
-A deployment file (TOML) names the rig, the Zenoh topology and which services run on which
-host::
-
-    [deployment]
-    rig = "lab"                    # key expressions rthm/lab/...
-    orchestrator = "local"         # the host whose launcher arms, starts and stops the test
-    [zenoh]
-    mode = "peer"                  # services' mode: peer (embedded default) or client
-    hub = "tcp/127.0.0.1:7447"     # the orchestrator's launcher listens here
-    router = false                 # true: that session is a Zenoh router, services are clients
-    [hosts.local]
-    services = ["rig", "sensing", "estimation", "substructure", "actuation", "logger"]
-    listen = "tcp/127.0.0.1:0"     # where this host's services listen (peer mode)
-    connect = "tcp/127.0.0.1:7448" # optional: this host's services (and launcher) connect here
-                                   # instead of the hub, e.g. a delay proxy in front of it
-
+The deployment is :mod:`rthm.launcher.deployment`'s, the collection of the log into a result
+:mod:`rthm.launcher.collect`'s.
 The orchestrating launcher picks the rig clock's epoch, waits until every service of the
 deployment (on any host) has declared its liveliness token, arms, starts at rig time 0, stops
 after the case's duration, and builds the same outputs as ``rthm run`` from the logger's MCAP
@@ -37,7 +23,6 @@ import sys
 import threading
 import time
 import tomllib
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -45,255 +30,30 @@ import msgpack
 import numpy as np
 import zenoh
 
-from rthm import messages
-from rthm.bus import (
+from rthm.config import Config, ConfigError, to_toml
+from rthm.launcher.collect import collect
+from rthm.launcher.deployment import (
+    Deployment,
+    Host,
+    check_ports,
+    load_deployment,
+    service_settings,
+)
+from rthm.rig.hardware import VIRTUAL, calibration_overrides
+from rthm.transport import messages
+from rthm.transport.bus import (
     LAUNCHER_ENV,
-    SERVICE_NAMES,
     SHUTDOWN_MARGIN,
     ServiceSettings,
     ZenohSettings,
-    settings_from_dict,
 )
-from rthm.config import Config, ConfigError, to_toml
-from rthm.rig.hardware import (
-    VIRTUAL,
-    HardwareConfig,
-    calibration_overrides,
-    hardware_from_dict,
-    require_ports,
-)
-from rthm.security import access_policy, check_folder
+from rthm.transport.security import access_policy, check_folder
 
-
-@dataclass(frozen=True)
-class Host:
-    name: str
-    services: tuple[str, ...]
-    listen: str = "tcp/127.0.0.1:0"
-    connect: str | None = None  # endpoint this host's sessions connect to (default: the hub)
-    # the host's processes: one service each, or several joined by "+" in the deployment
-    # ("sensing+estimation+actuation": one process, one Zenoh session, no network hop between)
-    processes: tuple[tuple[str, ...], ...] = ()
-
-    def __post_init__(self) -> None:
-        if not self.processes:
-            object.__setattr__(self, "processes", tuple((s,) for s in self.services))
-
-
-@dataclass(frozen=True)
-class Deployment:
-    rig: str
-    orchestrator: str
-    mode: str
-    hub: str
-    router: bool
-    hosts: dict[str, Host] = field(default_factory=dict)
-    lease: float = 1.0
-    # [settings.SERVICE] tables ("*" for every service): service settings, under --service-set
-    settings: dict[str, dict[str, Any]] = field(default_factory=dict)
-    # [hardware]: the rig backend the rig service runs (no table: the virtual rig)
-    hardware: HardwareConfig = VIRTUAL
-    # [security]: the folder of `rthm certs` (mutual TLS on every link), and whether the
-    # router enforces the generated access policy; None: plain TCP (the loopback default)
-    certs: Path | None = None
-    acl: bool = True
-
-    def process_of(self, service: str) -> str:
-        """The name of the process (its identity) that runs ``service``."""
-        for host in self.hosts.values():
-            for members in host.processes:
-                if service in members:
-                    return "+".join(members)
-        raise KeyError(service)
-
-    def processes(self) -> list[str]:
-        return ["+".join(m) for h in self.hosts.values() for m in h.processes]
-
-    def tls(self, role: str) -> dict[str, str]:
-        """The [zenoh] TLS keys of a session of ``role`` (empty without security)."""
-        if self.certs is None:
-            return {}
-        return {"tls_ca": str(self.certs / "ca.pem"), "tls_cert": str(self.certs / f"{role}.pem"),
-                "tls_key": str(self.certs / f"{role}.key")}
-
-    def all_services(self) -> list[str]:
-        return [s for h in self.hosts.values() for s in h.services]
-
-
-_ENDPOINT = re.compile(r"(tcp|tls|udp|quic|ws)/(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.-]+):(\d{1,5})")
-
-
-def _is_endpoint(value: Any) -> bool:
-    """A Zenoh locator: ``PROTOCOL/HOST:PORT`` (``tcp/127.0.0.1:7447``), port 0-65535."""
-    if not isinstance(value, str):
-        return False
-    m = _ENDPOINT.fullmatch(value)
-    return m is not None and int(m.group(3)) <= 65535
-
-
-def load_deployment(path: Path, hardware: dict[str, Any] | None = None) -> Deployment:
-    """A deployment file, checked whole; ``hardware`` overrides keys of its ``[hardware]``
-    table (``rthm launch --set-hardware``)."""
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"no such deployment file: {path}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
-    known = {"deployment": {"rig", "orchestrator"},
-             "zenoh": {"mode", "hub", "router", "lease"}}
-    for top in data:
-        if top not in (*known, "hosts", "settings", "hardware", "security"):
-            raise ConfigError(f"{path}: unknown table [{top}] (known: deployment, zenoh, "
-                              "hosts, settings, hardware, security)")
-    for top, keys in known.items():
-        if not isinstance(data.get(top, {}), dict):
-            raise ConfigError(f"{path}: [{top}] must be a table")
-        for key in data.get(top, {}):
-            if key not in keys:
-                raise ConfigError(f"{path}: unknown key {top}.{key} (known: "
-                                  f"{', '.join(sorted(keys))})")
-    dep = data.get("deployment", {})
-    z = data.get("zenoh", {})
-    rig = dep.get("rig", "lab")
-    if not isinstance(rig, str) or not re.fullmatch(r"[A-Za-z0-9_-]+", rig):
-        raise ConfigError(f"deployment.rig must be a plain name (letters, digits, _ and -; it "
-                          f"is part of every key expression) (got {rig!r})")
-    if not isinstance(data.get("hosts", {}), dict):
-        raise ConfigError(f"{path}: hosts must be tables [hosts.NAME]")
-    hosts: dict[str, Host] = {}
-    for name, h in data.get("hosts", {}).items():
-        if not isinstance(h, dict):
-            raise ConfigError(f"{path}: hosts.{name} must be a table")
-        if not re.fullmatch(r"[A-Za-z0-9_-]+", name):
-            raise ConfigError(f"{path}: host name {name!r} must be a plain name")
-        for key in h:
-            if key not in ("services", "listen", "connect"):
-                raise ConfigError(f"{path}: unknown key hosts.{name}.{key} (known: services, "
-                                  "listen, connect)")
-        listen = h.get("listen", "tcp/127.0.0.1:0")
-        if not _is_endpoint(listen):
-            raise ConfigError(f"hosts.{name}.listen must be an endpoint string such as "
-                              f"\"tcp/127.0.0.1:0\" (got {listen!r})")
-        entries = h.get("services", ())
-        if not isinstance(entries, list | tuple) or not all(isinstance(e, str) for e in entries):
-            raise ConfigError(f"hosts.{name}.services must be a list of service names "
-                              f"(got {entries!r})")
-        processes = tuple(tuple(entry.split("+")) for entry in entries)
-        services = tuple(s for group in processes for s in group)
-        for s in services:
-            if s not in SERVICE_NAMES:
-                raise ConfigError(f"hosts.{name}.services: unknown service {s!r} "
-                                  f"(known: {', '.join(SERVICE_NAMES)}; join several into "
-                                  f"one process with +)")
-        connect = h.get("connect")
-        if connect is not None and not _is_endpoint(connect):
-            raise ConfigError(f"hosts.{name}.connect must be an endpoint string such as "
-                              f"\"tcp/127.0.0.1:7448\" (got {connect!r})")
-        hosts[name] = Host(name, services, listen, connect, processes)
-    if not hosts:
-        raise ConfigError(f"{path}: no [hosts.NAME] table")
-    everything = [s for h in hosts.values() for s in h.services]
-    for s in SERVICE_NAMES:
-        if everything.count(s) != 1:
-            raise ConfigError(f"{path}: service {s!r} must run on exactly one host "
-                              f"(found {everything.count(s)})")
-    orchestrator = dep.get("orchestrator", next(iter(hosts)))
-    if not isinstance(orchestrator, str) or orchestrator not in hosts:
-        raise ConfigError(f"deployment.orchestrator {orchestrator!r} is not a host")
-    mode = z.get("mode", "peer")
-    if mode not in ("peer", "client"):
-        raise ConfigError(f"zenoh.mode must be peer or client (got {mode!r})")
-    settings = data.get("settings", {})
-    if not isinstance(settings, dict):
-        raise ConfigError(f"{path}: settings must be tables [settings.SERVICE]")
-    for name, table in settings.items():
-        if name != "*" and name not in SERVICE_NAMES:
-            raise ConfigError(f"{path}: [settings.{name}]: unknown service (known: "
-                              f"{', '.join(SERVICE_NAMES)}, or \"*\" for all)")
-        if not isinstance(table, dict):
-            raise ConfigError(f"{path}: settings.{name} must be a table of service settings")
-    table = data.get("hardware")
-    if hardware:
-        table = {**(table if isinstance(table, dict) else {}), **hardware}
-    hardware_config = VIRTUAL
-    if table is not None:
-        hardware_config = hardware_from_dict(table, base=path.parent)
-        if hardware_config.backend == "serial":
-            require_ports(hardware_config)
-    hub = z.get("hub", "tcp/127.0.0.1:7447")
-    router = z.get("router", False)
-    if not isinstance(router, bool):
-        raise ConfigError(f"zenoh.router must be true or false (got {router!r})")
-    security = data.get("security")
-    certs, acl = None, True
-    if security is not None:
-        if not isinstance(security, dict) or set(security) - {"certs", "acl"}:
-            raise ConfigError(f"{path}: [security] takes certs = \"FOLDER\" and acl = true/false "
-                              f"(got {security!r})")
-        folder, acl = security.get("certs"), security.get("acl", True)
-        if not isinstance(folder, str) or not folder:
-            raise ConfigError("security.certs must be the folder `rthm certs` wrote")
-        if not isinstance(acl, bool):
-            raise ConfigError(f"security.acl must be true or false (got {acl!r})")
-        certs = (path.parent / folder).resolve()
-        if not (isinstance(hub, str) and hub.startswith("tls/")):
-            raise ConfigError(f"with [security], zenoh.hub must be a tls/ endpoint (got {hub!r})")
-        if not router or mode != "client":
-            raise ConfigError("with [security], the orchestrator's launcher must be the router "
-                              "(zenoh.router = true) and the services its clients (zenoh.mode = "
-                              "\"client\"): the router is where the access policy is enforced")
-        for name, host in hosts.items():
-            if host.connect is not None and not host.connect.startswith("tls/"):
-                raise ConfigError(f"with [security], hosts.{name}.connect must be a tls/ "
-                                  f"endpoint (got {host.connect!r})")
-    lease = z.get("lease", 1.0)
-    if isinstance(lease, bool) or not isinstance(lease, int | float) or not 0.01 <= lease <= 60:
-        raise ConfigError(f"zenoh.lease must be a number of seconds in [0.01, 60] (got "
-                          f"{lease!r})")
-    if not _is_endpoint(hub):
-        raise ConfigError(f"zenoh.hub must be an endpoint such as \"tcp/127.0.0.1:7447\" "
-                          f"(got {hub!r})")
-    return Deployment(
-        rig=rig, orchestrator=orchestrator, mode=mode,
-        hub=hub, router=router, hosts=hosts, lease=float(lease),
-        settings={k: dict(v) for k, v in settings.items()}, hardware=hardware_config,
-        certs=certs, acl=acl,
-    )
-
-
-LAUNCHER_KEYS = ("rig", "epoch", "out", "run")
-"""Service settings the launcher sets itself (from the deployment and its clock)."""
 CONFIG_WAIT = 5.0  # s a service may take to answer its configuration query, token seen
 CAUSE_WAIT = 2.0  # s the launcher waits, after the actuation went safe, for a dying service
 
 
-def service_settings(dep: Deployment, overrides: dict[str, dict[str, Any]]
-                     ) -> dict[str, dict[str, Any]]:
-    """Each service's settings: the deployment's ``[settings."*"]``, then its
-    ``[settings.NAME]``, then the command line's ``*.key`` and ``NAME.key`` (later wins);
-    checked for every service of the deployment before anything starts."""
-    for source, tables in (("deployment [settings]", dep.settings), ("--service-set", overrides)):
-        for name, table in tables.items():
-            if name != "*" and name not in SERVICE_NAMES:
-                raise ConfigError(f"{source}: unknown service {name!r} (known: "
-                                  f"{', '.join(SERVICE_NAMES)}, or * for all)")
-            for key in table:
-                if key in LAUNCHER_KEYS:
-                    raise ConfigError(f"{source}: {name}.{key} is set by the launcher")
-    merged: dict[str, dict[str, Any]] = {}
-    for name in dep.all_services():
-        table = {**dep.settings.get("*", {}), **dep.settings.get(name, {}),
-                 **overrides.get("*", {}), **overrides.get(name, {})}
-        try:
-            settings_from_dict({"service": table})
-        except (ConfigError, TypeError) as exc:
-            raise ConfigError(f"settings of service {name}: {exc}") from None
-        merged[name] = table
-    return merged
-
-
-def _service_file(
+def service_file(
     out: Path, name: str, dep: Deployment, host: Host, config: Config, epoch: float,
     extra: dict[str, Any], run: str = "",
 ) -> Path:
@@ -327,6 +87,71 @@ class Interrupted(Exception):
 LAUNCHER_TOKEN = "launcher"
 """``rthm/<rig>/launcher/<host>``: the liveliness token of each host's launcher (not under
 ``health/``: a launcher is not one of the deployment's services)."""
+
+
+def cpu_steal() -> float | None:
+    """CPU time the hypervisor has taken from this virtual machine since boot, summed over its
+    CPUs [s] (``/proc/stat``'s steal column); None where there is none to read."""
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+class StealMeter:
+    """The CPU time the host took from this machine in each second of a test, on the rig
+    clock: in a virtual machine over its CPU quota every CPU stops for tens of milliseconds at a
+    time, whatever the priorities inside it, and the loop's latency shows it. Measured beside
+    the test so that a report can tell such spikes from the loop's own."""
+
+    PERIOD = 1.0  # s
+
+    def __init__(self, clock: Any) -> None:
+        self.clock = clock
+        self.seconds: list[tuple[float, float]] = []  # (rig time at the end, stolen [s])
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="steal", daemon=True)
+
+    def start(self) -> None:
+        if cpu_steal() is not None:
+            self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=2 * self.PERIOD)
+
+    def _run(self) -> None:
+        last = cpu_steal()
+        while not self._stop.wait(self.PERIOD):
+            now = cpu_steal()
+            if now is None or last is None:
+                return
+            self.seconds.append((self.clock(), max(0.0, now - last)))
+            last = now
+
+    def kpis(self, latency_t: np.ndarray, latency: np.ndarray) -> dict[str, Any] | None:
+        """Stolen time over the test and how many latency spikes (beyond five times the
+        median) fell in a second the host stole from; None with no measurement."""
+        inside = [(t, s) for t, s in self.seconds if t > 0.0]
+        if not inside:
+            return None
+        ends = np.array([t for t, _ in inside])
+        stolen = np.array([s for _, s in inside])
+        spikes = latency_t[latency > 5.0 * np.median(latency)] if latency.size else latency_t
+        hit = 0
+        for t in spikes:
+            i = int(np.searchsorted(ends, t))  # the second [ends[i] - 1, ends[i]] holds t
+            near = stolen[max(0, i - 1):i + 2]
+            hit += bool(near.size and near.max() > STOLEN)
+        return {"total": float(stolen.sum()), "seconds": int(np.sum(stolen > STOLEN)),
+                "max_per_second": float(stolen.max()), "spikes": int(spikes.size),
+                "spikes_in_stolen_seconds": hit}
+
+
+STOLEN = 0.005  # s in a second: a second the host took CPU time from (above the counter's tick)
 
 
 class Launcher:
@@ -379,7 +204,7 @@ class Launcher:
                     *(a for path in paths for a in ("--config", str(path)))]
         # its own session, so that a Ctrl-C at the terminal reaches only this launcher, which
         # stops the services in their safe order; bound to this launcher's life all the same
-        # (rthm.bus.bind_to_launcher: a SIGKILLed launcher leaves no service behind)
+        # (rthm.transport.bus.bind_to_launcher: a SIGKILLed launcher leaves no service behind)
         self.procs[name] = subprocess.Popen(
             [sys.executable, *argv], stdout=err, stderr=subprocess.STDOUT,
             start_new_session=True, env={**os.environ, LAUNCHER_ENV: str(os.getpid())},
@@ -411,8 +236,8 @@ class Launcher:
                 p.wait()
 
     def _grace(self, process: str | None) -> float:
-        """s a process may take to shut down before it forces itself out (rthm.bus), plus a
-        second: the launcher waits that long before it kills it."""
+        """s a process may take to shut down before it forces itself out (rthm.transport.bus), plus
+        a second: the launcher waits that long before it kills it."""
         if process is None:
             return 0.0
         timeouts = [float(self.extra.get(m, {}).get("stop_timeout", ServiceSettings.stop_timeout))
@@ -571,10 +396,12 @@ class Launcher:
             previous = {sig: signal.signal(sig, on_signal)
                         for sig in (signal.SIGINT, signal.SIGTERM)}
             code = 1
+            self.steal = StealMeter(lambda: time.monotonic() - epoch)
             try:
+                self.steal.start()
                 for members in self.host.processes:
                     self._spawn(members, [
-                        _service_file(self.out, name, self.dep, self.host, self.config, epoch,
+                        service_file(self.out, name, self.dep, self.host, self.config, epoch,
                                       self.extra, self.run_id if self.orchestrating else "")
                         for name in members])
                 code = self._orchestrate(control, epoch, duration) if self.orchestrating \
@@ -586,6 +413,7 @@ class Launcher:
                 raise
             finally:
                 cleaning.set()
+                self.steal.stop()
                 if self.orchestrating and code != 0:
                     # on every way out but a normal stop, every host's actuation goes safe
                     try:
@@ -737,164 +565,9 @@ class Launcher:
         return 0
 
 
-def read_valid(files: list[Path]) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, int]]:
-    """Every message of the log that passes its stream's schema, as float columns per stream.
-
-    The logger stores payloads untouched, malformed ones included: they are counted per
-    stream and left out here, exactly as the services drop them. A segment the logger could
-    not finish (killed, a full disk) is read up to its last complete record (recovered into a
-    temporary file first, as ``rthm log recover`` does).
-    """
-    import tempfile
-
-    from mcap.reader import make_reader
-
-    from rthm.logtools import _check_file, recover
-
-    rows: dict[str, list[dict[str, Any]]] = {}
-    bad: dict[str, int] = {}
-    for original in files:
-        with tempfile.TemporaryDirectory(prefix="rthm-recover-") as scratch:
-            path = original
-            try:
-                _check_file(original, complete=True)
-            except ConfigError:
-                path = recover(original, Path(scratch) / original.name).out
-            _read_valid_file(path, rows, bad, make_reader)
-    columns: dict[str, dict[str, np.ndarray]] = {}
-    for stream, msgs in rows.items():
-        names = ["t", *(f.name for f in messages.STREAMS[stream].fields if f.kind is not str)]
-        columns[stream] = {n: np.array([float(m[n]) for m in msgs]) for n in names}
-        for f in messages.STREAMS[stream].fields:
-            if f.kind is str:
-                columns[stream][f.name] = np.array([m[f.name] for m in msgs])
-    return columns, bad
-
-
-def _read_valid_file(path: Path, rows: dict[str, list[dict[str, Any]]], bad: dict[str, int],
-                     make_reader: Any) -> None:
-    with path.open("rb") as fh:
-        for _, channel, message in make_reader(fh).iter_messages():
-            try:
-                stream = messages.stream_of(channel.topic)
-            except messages.DecodeError:
-                continue
-            if stream not in messages.STREAMS or channel.topic.count("/") != 2:
-                continue
-            try:
-                rows.setdefault(stream, []).append(messages.decode(stream, message.data))
-            except messages.DecodeError:
-                bad[stream] = bad.get(stream, 0) + 1
-
-
-def collect(out: Path, config: Config, case: str) -> Any:
-    """Build a RunResult from the logger's MCAP file: the loop signals on the state grid."""
-    from rthm.loop import initial_tension, load_signal
-    from rthm.mil import UNITS, _baseline, compute_kpis
-    from rthm.result import RunResult
-
-    files = sorted((out / "log").glob("run_*.mcap"))
-    if not files:
-        raise ConfigError(f"no log written under {out / 'log'}")
-    streams, bad = read_valid(files)
-    T = config.loop.period
-    if "predicted" not in streams or "motor_cmd" not in streams:
-        raise ConfigError("the log holds no loop data (predicted/motor_cmd missing)")
-    tp = streams["predicted"]["t"]
-    keep = (tp >= -1e-9) & (tp < config.run.duration - 1e-9)
-    t = tp[keep]
-
-    def on_grid(stream: str, name: str, *, interp: bool = False) -> np.ndarray:
-        data = streams.get(stream)
-        if data is None or name not in data:
-            return np.full(t.size, np.nan)
-        ts, vs = data["t"], data[name]
-        order = np.argsort(ts, kind="stable")
-        ts, vs = ts[order], vs[order]
-        if interp:
-            return np.interp(t, ts, vs)
-        idx = np.searchsorted(ts, t - 1e-9)
-        hit = (idx < ts.size) & (np.abs(ts[np.minimum(idx, ts.size - 1)] - t) < 0.5 * T)
-        out_ = np.full(t.size, np.nan)
-        out_[hit] = vs[idx[hit]]
-        return out_
-
-    sig: dict[str, np.ndarray] = {"t": t - t[0] if t.size else t}
-    sig["force_ref"] = on_grid("motor_cmd", "force_ref")
-    sig["force_ff"] = on_grid("motor_cmd", "force_ff")
-    sig["force_meas"] = on_grid("predicted", "force_meas")
-    sig["force_hat"] = on_grid("predicted", "force_hat")
-    # the virtual rig knows the true state; hardware only what its sensors say, so there the
-    # KPIs judge the estimates (x̂_P of the bias observer, the force ring's force)
-    has_truth = "truth" in streams
-    sig["force_true"] = on_grid("truth", "tension", interp=True) if has_truth \
-        else on_grid("predicted", "force_meas")
-    sig["theta_w"] = on_grid("predicted", "theta_w")
-    sig["theta_w_pred"] = on_grid("predicted", "theta_w_pred")
-    sig["theta_M_cmd"] = on_grid("motor_cmd", "angle")
-    sig["theta_M"] = on_grid("predicted", "theta_M")
-    sig["x_P"] = on_grid("truth", "x_P", interp=True) if has_truth \
-        else on_grid("predicted", "x_P_hat")
-    sig["x_P_hat"] = on_grid("predicted", "x_P_hat")
-    sig["x_us"] = on_grid("state", "x_us")
-    sig["horizon"] = on_grid("predicted", "horizon")
-    if "actuator" in streams:
-        sig["actuator_delay"] = on_grid("actuator", "delay", interp=True)
-    if config.run.mode == "hybrid":
-        sig["horizon_sub"] = on_grid("predicted", "horizon_sub")
-        sig["latency"] = on_grid("latency", "latency")
-        sig["age"] = on_grid("latency", "age")
-        # the numerical mass as the actuation used it: the force reference's echo time
-        sig["x_N"] = on_grid("force_ref", "x_N")
-        sig["F_ext"] = on_grid("force_ref", "F_ext")
-    for name, values in sig.items():  # hold the last value over lost samples
-        if name != "t" and np.isnan(values).any() and not np.isnan(values).all():
-            valid = ~np.isnan(values)
-            idx = np.where(valid, np.arange(values.size), 0)
-            np.maximum.accumulate(idx, out=idx)
-            first = int(np.argmax(valid))
-            values[first:] = values[idx[first:]]
-            values[:first] = values[first]
-    ts = sig["t"]
-    baseline = _baseline(config, ts, load_signal(config, ts), config.rig.k_P,
-                         initial_tension(config))
-    result = RunResult(case=case, mode=config.run.mode, config=config.to_dict(), signals=sig,
-                       units={k: UNITS[k] for k in (*sig, *baseline) if k in UNITS},
-                       baseline=baseline)
-    result.kpis = compute_kpis(result, k_P=config.rig.k_P)
-    result.kpis["samples"] = {"expected": round(config.run.duration / T), "logged": int(t.size)}
-    result.kpis["log_bad_payloads"] = bad
-    lat = sig.get("latency")
-    if lat is not None and np.isfinite(lat).any():
-        p50, p90, p99, p999 = np.nanpercentile(lat, [50, 90, 99, 99.9])
-        result.kpis["latency"] = {
-            "median": float(p50), "p90": float(p90), "p99": float(p99), "p999": float(p999),
-            "max": float(np.nanmax(lat)), "t_max": float(t[int(np.nanargmax(lat))]),
-            "age_median": float(np.nanmedian(sig["age"])),
-        }
-    actuator = streams.get("actuator")
-    if actuator is not None and actuator["t"].size:
-        last = int(np.argmax(actuator["t"]))
-        result.kpis["actuator_delay"] = {
-            "source": config.predictor.horizon_source,
-            **{k: float(actuator[k][last]) for k in ("delay", "raw", "correlation")},
-            **{k: int(actuator[k][last]) for k in ("windows", "rejected")},
-        }
-    result.kpis["physical_state"] = "true (virtual rig)" if has_truth \
-        else "estimated (x_P_hat, force ring)"
-    cmd_delay = on_grid("truth", "cmd_delay", interp=True) if has_truth \
-        else on_grid("drive", "cmd_delay", interp=True)
-    if np.isfinite(cmd_delay).any():
-        result.kpis["command_delay"] = {
-            "median": float(np.nanmedian(cmd_delay)),
-            "p90": float(np.nanpercentile(cmd_delay, 90)),
-        }
-    return result
-
-
 def cmd_launch(args: Any) -> int:
     from rthm.cases import resolve
-    from rthm.output import write_run
+    from rthm.results.output import write_run
 
     hardware: dict[str, Any] = {}
     for text in getattr(args, "set_hardware", []):
@@ -944,12 +617,18 @@ def cmd_launch(args: Any) -> int:
     if code != 0:
         return _report_incomplete(launcher, out, config, name, code, report=not args.no_report)
     result = collect(out, config, name)
+    if "latency" in result.kpis:
+        lat_t, lat = result.signals["t"], result.signals["latency"]
+        ok = np.isfinite(lat)
+        stolen = launcher.steal.kpis(lat_t[ok], lat[ok])
+        if stolen is not None:
+            result.kpis["host_steal"] = stolen
     report = write_run(result, out, report=not args.no_report)
-    from rthm.cli import _summary_lines
+    from rthm.results.output import summary_lines
 
     print(f"case {name} ({config.run.mode}, {config.run.duration:g} s) distributed on "
           f"{', '.join(dep.hosts)} -> {out}")
-    for line in _summary_lines(result.kpis):
+    for line in summary_lines(result.kpis):
         print(line)
     if "latency" in result.kpis:
         lat = result.kpis["latency"]
@@ -957,6 +636,12 @@ def cmd_launch(args: Any) -> int:
               f"{1e3 * lat['p99']:.1f} / {1e3 * lat['p999']:.1f} / {1e3 * lat['max']:.1f} ms "
               f"(max at t = {lat['t_max']:.1f} s; reference age in use "
               f"{1e3 * lat['age_median']:.0f} ms)")
+    stolen = result.kpis.get("host_steal")
+    if stolen and stolen["seconds"]:
+        print(f"  {'CPU time taken by the host':<34} {stolen['total']:.2f} s in "
+              f"{stolen['seconds']} s of the test (a virtual machine over its quota); "
+              f"{stolen['spikes_in_stolen_seconds']} of {stolen['spikes']} latency spikes "
+              "fell then")
     if "command_delay" in result.kpis:
         cd = result.kpis["command_delay"]
         print(f"  {'sample -> motor command median':<34} {1e3 * cd['median']:.1f} ms")
@@ -996,7 +681,7 @@ def _report_incomplete(launcher: Launcher, out: Path, config: Config, name: str,
                        *, report: bool) -> int:
     """After a test a fault ended: the report of what was logged, marked incomplete (the
     cause and the rig time it ended at). ``code`` is returned whatever happens here."""
-    from rthm.output import write_run
+    from rthm.results.output import write_run
 
     if launcher.problem is None:
         return code  # it never started: there is nothing to report
@@ -1033,18 +718,6 @@ def cause_line(lines: list[str]) -> str:
     first = errors[-1]
     end = next((i for i in starts if i > first), len(lines))
     return lines[end - 1]
-
-
-def check_ports(hw: HardwareConfig) -> None:
-    """On the rig's host, before anything starts: the serial backend's device paths exist
-    (pyserial URLs such as ``socket://`` are left to the driver)."""
-    if hw.backend != "serial":
-        return
-    for key in ("motor_port", "sensor_port"):
-        port = getattr(hw, key)
-        if "://" not in port and not os.path.exists(port):
-            raise ConfigError(f"hardware.{key}: no such device {port} (is it plugged in? "
-                              f"`ls /dev/serial/by-id/`; or rehearse with `rthm emulate rig`)")
 
 
 def _toml_or_text(raw: str) -> Any:
@@ -1089,5 +762,4 @@ def status_of(session: Any, rig: str, service: str, timeout: float = 1.0) -> dic
                   f"status from {service}", timeout)
 
 
-__all__ = ["Deployment", "Launcher", "cmd_launch", "collect", "config_of", "load_deployment",
-           "status_of"]
+__all__ = ["Launcher", "cmd_launch", "config_of", "status_of"]

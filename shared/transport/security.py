@@ -10,7 +10,7 @@ session.
 
 At the router, an ``access_control`` policy generated from the deployment (default deny)
 names, per role, what it may put and what it may read: a stream may be put only by its
-publisher role (:data:`rthm.messages.STREAMS`), ``control`` only by the orchestrator (the
+publisher role (:data:`rthm.transport.messages.STREAMS`), ``control`` only by the orchestrator (the
 router's own session), and each role subscribes only to the streams it reads
 (:data:`READS`). Zenoh enforces it on every message that crosses the router (its ingress and
 egress checks by the certificate's common name). What it does not do is documented in
@@ -29,8 +29,8 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
-from rthm import messages
 from rthm.config import ConfigError
+from rthm.transport import messages
 
 SERVICE_ROLES = ("rig", "sensing", "estimation", "substructure", "actuation", "logger")
 ROLES = (*SERVICE_ROLES, "launcher", "router")
@@ -218,45 +218,3 @@ def make_certs(folder: Path, *, names: Iterable[str] = (), days: int = 365,
         write(key_path, pem_key(key), 0o600)
         write(cert_path, cert.public_bytes(serialization.Encoding.PEM), 0o644)
     return written
-
-
-# -- rthm certs -----------------------------------------------------------------------------
-
-def cmd_certs(args: Any) -> int:
-    from urllib.parse import urlsplit
-
-    from rthm.launch import load_deployment
-
-    names = list(args.name)
-    roles: list[str] = list(ROLES)
-    if args.deployment:
-        dep = load_deployment(Path(args.deployment))
-        roles = [*dict.fromkeys([*dep.processes(), "launcher", "router"])]
-        host = urlsplit("//" + dep.hub.split("/", 1)[-1]).hostname
-        if host and host not in ("0.0.0.0", "::"):
-            names.append(host)
-    folder = Path(args.folder)
-    written = make_certs(folder, names=names, days=args.days, roles=roles, replace=args.new_ca)
-    print(f"rthm certs: {len(written)} files in {folder} (keys readable by their owner only)")
-    print(f"  lab CA      {folder / 'ca.pem'} (its key ca.key: keep it on this host only)")
-    for role in roles:
-        print(f"  {role:<11} {folder / (role + '.pem')}, {folder / (role + '.key')}")
-    print("  router certificate valid for: " + ", ".join(dict.fromkeys(
-        ["127.0.0.1", "localhost", *names])))
-    print("Copy to another host only ca.pem and the .pem/.key of the processes it runs (and "
-          "launcher.*); point the deployment's [security] certs at the folder.")
-    return 0
-
-
-def add_parser(sub: Any) -> None:
-    sp = sub.add_parser("certs", help="make a lab CA and per-role certificates (mutual TLS)")
-    sp.add_argument("folder", help="where to write them (created 0700)")
-    sp.add_argument("--deployment", help="deployment file: one identity per process it runs, "
-                    "and the hub's host in the router's certificate")
-    sp.add_argument("--name", action="append", default=[],
-                    help="another DNS name or IP address the router is reached at (repeatable)")
-    sp.add_argument("--days", type=int, default=365, help="validity [days] (default 365)")
-    sp.add_argument("--new-ca", action="store_true",
-                    help="make a new CA even if the folder has one (every host needs the new "
-                    "ca.pem then)")
-    sp.set_defaults(func=cmd_certs)

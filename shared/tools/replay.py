@@ -1,16 +1,16 @@
 """Replay: a recorded run's measurements back through the estimation and control, offline.
 
 The replay backend (DESIGN §2) feeds the sensor values of a recorded test, sample by sample and
-as fast as the blocks go, through the same stages the test ran (:class:`rthm.loop.Estimation`:
-observers 11.3 and 10.3, predictor 9.6; :class:`rthm.loop.Actuation`: controller 8.2 + 8.3),
-with the recorded configuration or one with other ``predictor``, ``observer`` or ``controller``
-settings. A replay cannot move the recorded mass, so it is open loop: it recomputes the
-estimates (``theta_w``, ``theta_w_pred``, ``x_P_hat``, ``x_pred``, ``force_hat``) and the motor
-command the controller would have sent, for the recorded measurements, force references and
-measured loop latencies. With unchanged settings it reproduces the recorded estimates and
-commands bit for bit. (In a distributed log, a ``latency`` message is taken to have reached the
-estimation before the next sample; one that came later shows up as a ``horizon_sub``
-difference in ``estimates``.)
+as fast as the blocks go, through the same stages the test ran
+(:class:`rthm.runtime.loop.Estimation`: observers 11.3 and 10.3, predictor 9.6;
+:class:`rthm.runtime.loop.Actuation`: controller 8.2 + 8.3), with the recorded configuration or one
+with other ``predictor``, ``observer`` or ``controller`` settings. A replay cannot move the
+recorded mass, so it is open loop: it recomputes the estimates (``theta_w``, ``theta_w_pred``,
+``x_P_hat``, ``x_pred``, ``force_hat``) and the motor command the controller would have sent, for
+the recorded measurements, force references and measured loop latencies. With unchanged settings it
+reproduces the recorded estimates and commands bit for bit. (In a distributed log, a ``latency``
+message is taken to have reached the estimation before the next sample; one that came later shows
+up as a ``horizon_sub`` difference in ``estimates``.)
 
 Sources
 -------
@@ -53,13 +53,14 @@ from typing import Any
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-from rthm import messages
 from rthm.blocks import kpis
 from rthm.blocks.observers import BiasObserver
+from rthm.cases import initial_tension
 from rthm.config import Config, ConfigError, from_dict, load_toml, parse_override
-from rthm.loop import Actuation, Estimation, Measurement, Sensing, initial_tension
-from rthm.output import write_csv
+from rthm.results.output import write_csv
 from rthm.rig.interface import SensorFrame, calibration_of, rest_position
+from rthm.runtime.loop import Actuation, Estimation, Measurement, Sensing
+from rthm.transport import messages
 
 REPLAYABLE = ("predictor", "observer", "controller")
 """Sections a replay may change: the rest (rig, loop, load...) made the recording."""
@@ -201,7 +202,7 @@ def read_run_dir(path: Path) -> Recording:
 
 # -- MCAP log -------------------------------------------------------------------------------------
 def _config_of_log(paths: Sequence[Path]) -> Config:
-    from rthm.logtools import read_metadata
+    from rthm.logs.tools import read_metadata
 
     for name, entries in read_metadata(paths):
         if name == "rthm" and "config" in entries:
@@ -224,7 +225,7 @@ def _first_by_t(t: Array) -> dict[float, int]:
 
 def read_mcap(paths: Sequence[Path], config: Config | None = None) -> Recording:
     """Finished MCAP segments of one run (in order) → a :class:`Recording`."""
-    from rthm.logtools import read_log
+    from rthm.logs.tools import read_log
 
     if config is None:
         config = _config_of_log(paths)

@@ -25,7 +25,7 @@ descriptor 1024, plenty for the few links of a test::
         proxy.delay = 0.025
 
 ``rthm proxy --listen HOST:PORT --target HOST:PORT --delay S [--jitter S]`` runs one in the
-foreground until SIGINT/SIGTERM (``python -m rthm.delayproxy`` takes the same options).
+foreground until SIGINT/SIGTERM (``python -m rthm.tools.delayproxy`` takes the same options).
 """
 
 from __future__ import annotations

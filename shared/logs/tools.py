@@ -1,4 +1,4 @@
-"""Tools for the raw MCAP logs of :mod:`rthm.logwriter`: recover, read, export (DESIGN §6).
+"""Tools for the raw MCAP logs of :mod:`rthm.logs.writer`: recover, read, export (DESIGN §6).
 
 - :func:`recover` repairs a segment whose writer was killed (no summary or footer, maybe a torn
   last record): it keeps every complete record up to the first truncated or corrupt one and
@@ -64,7 +64,7 @@ from mcap.stream_reader import breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from rthm.config import ConfigError
-from rthm.logwriter import GAPS_KEY, split_key
+from rthm.logs.writer import GAPS_KEY, split_key
 
 MAGIC = bytes((137, 77, 67, 65, 80, 48, 13, 10))
 FORMATS = ("mat", "parquet", "csv", "mcap-json")
@@ -88,7 +88,7 @@ def _paths(path_or_paths: PathLike | Iterable[PathLike]) -> list[Path]:
     return paths
 
 
-def _check_file(path: Path, *, complete: bool) -> None:
+def check_file(path: Path, *, complete: bool) -> None:
     """One clear ConfigError line if ``path`` is missing, unreadable, not MCAP or unfinished."""
     if not path.exists():
         raise ConfigError(f"log file {path} not found")
@@ -114,7 +114,7 @@ def _check_file(path: Path, *, complete: bool) -> None:
 @contextlib.contextmanager
 def _reading(path: Path) -> Iterator[IO[bytes]]:
     """Open a finished MCAP; turn read errors into one ConfigError line naming the file."""
-    _check_file(path, complete=True)
+    check_file(path, complete=True)
     with open(path, "rb") as f:
         try:
             yield f
@@ -243,7 +243,7 @@ def recover(path: PathLike, out: PathLike | None = None) -> RecoverReport:
     """
     src = Path(path)
     dst = Path(out) if out is not None else default_recover_path(src)
-    _check_file(src, complete=False)
+    check_file(src, complete=False)
     if dst.resolve() == src.resolve():
         raise ConfigError(f"recover would overwrite its source {src}: choose another --out")
     dst.parent.mkdir(parents=True, exist_ok=True)
@@ -620,7 +620,7 @@ def export(paths: PathLike | Iterable[PathLike], fmt: str, out: PathLike | None 
         raise ConfigError(f"export format must be one of {', '.join(FORMATS)} (got {fmt!r})")
     files = _paths(paths)
     for p in files:
-        _check_file(p, complete=True)
+        check_file(p, complete=True)
     folder = Path(out) if out is not None else files[0].parent
     folder.mkdir(parents=True, exist_ok=True)
     stem = _stem(files[0])
