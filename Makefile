@@ -28,12 +28,15 @@ test: $(BIN)/.installed
 	$(BIN)/python -m pytest -q -n 2 -m "not zenoh" --durations=10; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no tests: treating as a failure"; exit 1; fi; \
 	[ $$rc -eq 0 ] || exit $$rc; \
-	$(BIN)/python -m pytest -q -m zenoh --durations=20; rc=$$?; \
+	$(BIN)/python -m pytest -q -m "zenoh and not bench" --durations=20; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no zenoh tests: treating as a failure"; exit 1; fi; \
 	exit $$rc
 
+# the wall-clock benchmarks: the MIL runner's speed, and the injected-delay figures across
+# separate distributed runs with their targets (about 6 minutes)
 bench: $(BIN)/.installed
 	$(BIN)/rthm bench mil
+	$(BIN)/python -m pytest -q -s -m bench tests/test_delay_injection.py
 
 docs: $(BIN)/.installed
 	$(BIN)/rthm config docs --write docs/configuration.md

@@ -177,7 +177,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
 def cmd_service(args: argparse.Namespace) -> int:
     import importlib
 
-    from rthm.transport.bus import SERVICE_NAMES, Service, load_service_file, run_group
+    from rthm.transport.bus import Service, load_service_file, run_group
+    from rthm.transport.roles import SERVICE_NAMES
 
     members = args.name.split("+")
     for name in members:

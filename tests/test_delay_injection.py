@@ -3,13 +3,18 @@
 Case I runs distributed on loopback as two launchers of one deployment: the rig host's launcher
 is the Zenoh router with rig, sensing, estimation, actuation and logger as its clients; the
 model host's substructure (and its launcher) reach the router only through a
-:class:`rthm.tools.delayproxy.DelayProxy` in this process. Six runs of 34 s with 0, 10 and 25 ms
-each way (25 ms four times: adaptive and fixed horizon, twice), the step at ``STEP_AT``, and
-one of 34 s whose delay is stepped 0 → 10 → 25 ms at run time. Checked: the force
-reference's round trip grows by twice the injected delay, the substructure's horizon settles
-at ``horizon + age``, and at 25 ms the adaptive horizon against the one fixed at its
-zero-injection value. The figures are printed (``pytest -s``) and written to
-``delay_injection.json`` in the test's temporary directory.
+:class:`rthm.tools.delayproxy.DelayProxy` in this process.
+
+``make test`` runs one run of 34 s whose delay is stepped 0 → 10 → 25 ms each way at run time
+(the step of the load at ``STEP_AT``): the force reference's round trip grows by twice the
+injected delay within the run, and the substructure's horizon follows the measured age.
+
+The wall-clock figures across separate runs are a benchmark (marker ``bench``, ``make bench``:
+``pytest -m bench -s tests/test_delay_injection.py``; about 6 minutes): six runs of 34 s with
+0, 10 and 25 ms each way (25 ms four times: adaptive and fixed horizon, twice); their targets
+are the asserts (round trip + 2 × delay to ``RUN_SCATTER``, the horizon at ``horizon + age``,
+the adaptive horizon's x_P NRMSE below the fixed one's). The figures are printed and written
+to ``delay_injection.json`` in the test's temporary directory.
 """
 
 from __future__ import annotations
@@ -228,6 +233,21 @@ def step_medians(run: Run) -> list[float]:
 
 
 @pytest.fixture(scope="module")
+def stepped(tmp_path_factory: pytest.TempPathFactory) -> Run:
+    """One run whose delay each way is stepped through DELAYS at run time."""
+    run = run_case(tmp_path_factory.mktemp("delay_stepped"), "steps", 0.0,
+                   duration=FIRST_BLOCK + STEP * (len(DELAYS) - 1),
+                   schedule=tuple(zip(step_starts(), DELAYS, strict=True)))
+    steps = step_medians(run)
+    print(f"\none run, delay stepped at {step_starts()} s (median of each block's last "
+          f"{WINDOW:g} s):")
+    for d, m in zip(DELAYS, steps, strict=True):
+        print(f"{1e3 * d:6.0f} ms  round trip {1e3 * m:6.2f} ms  extra {1e3 * (m - steps[0]):6.2f}"
+              " ms")
+    return run
+
+
+@pytest.fixture(scope="module")
 def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Run]:
     tmp = tmp_path_factory.mktemp("delay_injection")
     results = {f"{d:g}": run_case(tmp, f"d{round(d * 1e3)}", d) for d in DELAYS}
@@ -237,16 +257,11 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Run]:
     # a second adaptive/fixed pair: single wall-clock runs scatter by ~20 % in x_P NRMSE
     results["0.025_b"] = run_case(tmp, "d25_b", 0.025)
     results["0.025_fixed_b"] = run_case(tmp, "d25_fixed_b", 0.025, fixed=zero_age)
-    results["steps"] = run_case(tmp, "steps", 0.0,
-                                duration=FIRST_BLOCK + STEP * (len(DELAYS) - 1),
-                                schedule=tuple(zip(step_starts(), DELAYS, strict=True)))
     base = results["0"].kpis["latency"]["median"]
-    figures: dict[str, Any] = {"duration": DURATION, "runs": [], "steps": []}
+    figures: dict[str, Any] = {"duration": DURATION, "runs": []}
     print("\ninjected  fixed  round trip  extra    age   horizon_sub(end)  x_P NRMSE  "
           "proxy late  wall")
-    for key, r in results.items():
-        if key == "steps":
-            continue
+    for r in results.values():
         lat = r.kpis["latency"]
         row = {
             "injected_each_way": r.delay, "fixed_horizon": r.fixed,
@@ -264,14 +279,6 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Run]:
               f"{1e3 * lat['age_median']:3.0f} ms  {1e3 * row['horizon_sub_final']:8.1f} ms  "
               f"{r.kpis['x_P_nrmse']:13.4f}  {1e3 * r.proxy_late['median']:7.2f} ms  "
               f"{r.wall:4.0f} s")
-    steps = step_medians(results["steps"])
-    print(f"one run, delay stepped at {step_starts()} s (median of each block's last "
-          f"{WINDOW:g} s):")
-    for d, m in zip(DELAYS, steps, strict=True):
-        figures["steps"].append({"injected_each_way": d, "round_trip_median": m,
-                                 "extra_round_trip": m - steps[0]})
-        print(f"{1e3 * d:6.0f} ms  round trip {1e3 * m:6.2f} ms  extra {1e3 * (m - steps[0]):6.2f}"
-              " ms")
     path = tmp / "delay_injection.json"
     path.write_text(json.dumps(figures, indent=2) + "\n")
     print(f"figures: {path}")
@@ -279,18 +286,37 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Run]:
 
 
 @pytest.mark.parametrize("delay", DELAYS[1:])
-def test_round_trip_grows_by_twice_the_injected_delay(runs: dict[str, Run], delay: float) -> None:
-    """Within one run (delay stepped at run time) to 1 ms; across separate runs to
-    ``RUN_SCATTER``. (Before the sensing waited for the frame of its grid instant, samples
-    taken one 4 ms frame early added 4 ms steps to the round trip, and separate runs differed
-    by 3–9 ms.)"""
-    steps = step_medians(runs["steps"])
+def test_round_trip_grows_by_twice_the_delay_stepped_in_one_run(stepped: Run,
+                                                                delay: float) -> None:
+    """To 1 ms: the software part of the round trip is common to the blocks of one run.
+    (Before the sensing waited for the frame of its grid instant, samples taken one 4 ms
+    frame early added 4 ms steps to the round trip.)"""
+    steps = step_medians(stepped)
     assert steps[DELAYS.index(delay)] - steps[0] == pytest.approx(2 * delay, abs=1e-3)
+
+
+def test_the_substructure_horizon_follows_the_stepped_delay(stepped: Run) -> None:
+    """At the end of the last block (25 ms each way): the substructure's horizon is the
+    predictor's plus the smoothed age of the reference in use, which covers the round trip."""
+    s = stepped.series
+    last = s["t"] >= s["t"][-1] - WINDOW
+    age = float(np.median(s["age"][last]))
+    assert age >= 2 * DELAYS[-1]
+    offset = s["horizon_sub"] - s["horizon"]
+    assert float(np.median(offset[last])) == pytest.approx(age, abs=1e-3)
+
+
+@pytest.mark.bench
+@pytest.mark.parametrize("delay", DELAYS[1:])
+def test_round_trip_grows_by_twice_the_injected_delay(runs: dict[str, Run], delay: float) -> None:
+    """Across separate runs to ``RUN_SCATTER`` (separate runs differed by 3–9 ms before the
+    sensing waited for the frame of its grid instant)."""
     base = runs["0"].kpis["latency"]["median"]
     measured = runs[f"{delay:g}"].kpis["latency"]["median"]
     assert measured - base == pytest.approx(2 * delay, abs=RUN_SCATTER)
 
 
+@pytest.mark.bench
 @pytest.mark.parametrize("delay", DELAYS)
 def test_substructure_horizon_settles_at_horizon_plus_age(runs: dict[str, Run],
                                                           delay: float) -> None:
@@ -308,6 +334,7 @@ def test_substructure_horizon_settles_at_horizon_plus_age(runs: dict[str, Run],
     assert offset[-1] == pytest.approx(age, abs=0.0045)  # final value, within one frame
 
 
+@pytest.mark.bench
 def test_fixed_horizon_stays_at_its_zero_injection_value(runs: dict[str, Run]) -> None:
     s = runs["0.025_fixed"].series
     zero_age = runs["0"].kpis["latency"]["age_median"]
@@ -317,6 +344,7 @@ def test_fixed_horizon_stays_at_its_zero_injection_value(runs: dict[str, Run]) -
     assert np.median(s["age"]) >= 2 * 0.025  # the delay was there; only the horizon ignored it
 
 
+@pytest.mark.bench
 def test_adaptive_horizon_tracks_the_baseline_better_than_a_fixed_one(
         runs: dict[str, Run]) -> None:
     """At 25 ms each way, two pairs of runs: the mean x_P NRMSE against the numerical baseline

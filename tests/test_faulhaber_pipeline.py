@@ -177,6 +177,11 @@ def test_character_counters(emulator: FaulhaberEmulator) -> None:
     with serial.Serial(emulator.path, timeout=TIMEOUT) as port:
         port.write(b" pos\r\n")  # spaces and LF are on the line too
         assert port.read_until(b"\n") == b"0\r\n"
+    # the emulator counts a write once os.write returns, and may read the LF after it
+    # answered the CR: the answer can be here a moment before the counters are
+    until = time.monotonic() + 2.0
+    while emulator.characters != {"received": 6, "sent": 3} and time.monotonic() < until:
+        time.sleep(0.005)
     assert emulator.characters == {"received": 6, "sent": 3}
     assert emulator.counters == {"commands": 1, "errors": 0, "dropped": 0}
 

@@ -118,7 +118,8 @@ def test_every_service_subscribes_only_to_what_the_policy_lets_it_read() -> None
         svc.setup()
         assert {*svc.inboxes, "control"} <= set(READS[svc.name]), svc.name
         svc.close()
-    assert set(READS) == {*SERVICE_ROLES, "launcher"} - {"logger"}
+    assert set(READS) == {*SERVICE_ROLES, "launcher"}
+    assert READS["logger"] == ("**",)  # the logger reads everything
 
 
 def secure_deployment(tmp: Path, port: int, *, secure: bool) -> Path:

@@ -37,9 +37,9 @@ from rthm.rig.hardware import (
     require_ports,
 )
 from rthm.transport.bus import (
-    SERVICE_NAMES,
     settings_from_dict,
 )
+from rthm.transport.roles import REQUIRED, SERVICE_NAMES
 
 
 @dataclass(frozen=True)
@@ -172,7 +172,7 @@ def load_deployment(path: Path, hardware: dict[str, Any] | None = None) -> Deplo
         raise ConfigError(f"{path}: no [hosts.NAME] table")
     everything = [s for h in hosts.values() for s in h.services]
     for s in SERVICE_NAMES:
-        if everything.count(s) != 1:
+        if everything.count(s) != 1 and (s in REQUIRED or everything.count(s) > 1):
             raise ConfigError(f"{path}: service {s!r} must run on exactly one host "
                               f"(found {everything.count(s)})")
     orchestrator = dep.get("orchestrator", next(iter(hosts)))

@@ -47,6 +47,7 @@ from rthm.transport.bus import (
     ServiceSettings,
     ZenohSettings,
 )
+from rthm.transport.roles import SAFETY_ORDER
 from rthm.transport.security import access_policy, check_folder
 
 CONFIG_WAIT = 5.0  # s a service may take to answer its configuration query, token seen
@@ -424,7 +425,9 @@ class Launcher:
                 first = self._process_of("actuation")
                 self._terminate([first] if first else [], timeout=max(8.0, self._grace(first)))
                 order: list[str] = []
-                for service in ("substructure", "estimation", "sensing", "rig"):
+                # the actuation went first; the last rank (the logger) stops after the rest,
+                # so that the log holds the end
+                for service in SAFETY_ORDER[1:-1]:
                     key = self._process_of(service)
                     if key is not None and key != first and key not in order:
                         order.append(key)

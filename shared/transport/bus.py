@@ -34,10 +34,10 @@ import zenoh
 
 from rthm.config import Config, ConfigError, from_dict
 from rthm.transport import messages
+from rthm.transport.roles import SAFETY_ORDER
 
 log = logging.getLogger("rthm.transport.bus")
 
-SERVICE_NAMES = ("rig", "sensing", "estimation", "substructure", "actuation", "logger")
 
 
 @dataclass(frozen=True)
@@ -591,10 +591,6 @@ def open_session(name: str, zs: ZenohSettings) -> Any:
 SHUTDOWN_MARGIN = 2.0
 """s a shutdown may take beyond the services' ``stop_timeout`` before the process is forced
 out (after its last words)."""
-
-SAFETY_ORDER = ("actuation", "substructure", "estimation", "sensing", "rig", "logger")
-"""The order services of one process are made safe and closed in: the motor first."""
-
 
 def _safety_rank(svc: Service) -> int:
     return SAFETY_ORDER.index(svc.name) if svc.name in SAFETY_ORDER else len(SAFETY_ORDER)

@@ -31,21 +31,19 @@ from typing import Any
 
 from rthm.config import ConfigError
 from rthm.transport import messages
+from rthm.transport.roles import ALL, SERVICE_NAMES, SERVICES
 
-SERVICE_ROLES = ("rig", "sensing", "estimation", "substructure", "actuation", "logger")
+SERVICE_ROLES = SERVICE_NAMES
 ROLES = (*SERVICE_ROLES, "launcher", "router")
 """The identities of a deployment that runs each service in its own process; a process of
 several services (``sensing+estimation+actuation``) is one identity of that name."""
 
 READS: Mapping[str, tuple[str, ...]] = {
-    "rig": ("motor_cmd", "control"),
-    "sensing": ("sense", "control"),
-    "estimation": ("state", "latency", "actuator", "control"),
-    "substructure": ("predicted", "control"),
-    "actuation": ("predicted", "force_ref", "control"),
+    **{name: role.reads for name, role in SERVICES.items()},
     "launcher": ("latency", "motor_cmd", "control", "actuator"),
 }
-"""The streams each role subscribes to (the logger: all of them)."""
+"""The streams each role subscribes to (:data:`rthm.transport.roles.SERVICES`; ``**``: all
+of them, the logger's)."""
 
 CA_NAME = "ca"
 
@@ -93,7 +91,7 @@ def access_policy(rig: str, processes: Iterable[str], hosts: Iterable[str]) -> d
             rules.append(_rule(f"{role}-matching", ["declare_subscriber"], ["egress"],
                                [f"{base}/**"]))
             own += [f"{role}-put", f"{role}-matching"]
-        reads = [f"{base}/**"] if role == "logger" else \
+        reads = [f"{base}/**"] if ALL in READS[role] else \
             [messages.STREAMS[s].key(rig) for s in READS[role]]
         rules.append(_rule(f"{role}-subscribe", ["declare_subscriber"], ["ingress"], reads))
         rules.append(_rule(f"{role}-deliver", ["put"], ["egress"], reads))
