@@ -31,6 +31,31 @@ def service_file(tmp: Path, service: dict[str, object], zenoh: dict[str, object]
     return path
 
 
+def wait_for_token(port: int, rig: str, service: str, proc: subprocess.Popen[str],
+                   timeout: float = 30.0) -> None:
+    """Until the service's liveliness token is up (it is set up and serving), seen through a
+    session connected to its listen endpoint; fails if the process ends first."""
+    import zenoh
+
+    from rthm.transport import messages
+    from rthm.transport.bus import ZenohSettings
+
+    key = f"rthm/{rig}/{messages.HEALTH_PREFIX}/{service}"
+    config = ZenohSettings(mode="peer", connect=(f"tcp/127.0.0.1:{port}",)).zenoh_config()
+    until = time.monotonic() + timeout
+    while time.monotonic() < until:
+        assert proc.poll() is None, proc.communicate()
+        try:
+            with zenoh.open(config) as session:
+                while time.monotonic() < until and proc.poll() is None:
+                    if any(r.ok is not None for r in session.liveliness().get(key, timeout=0.5)):
+                        return
+                    time.sleep(0.05)
+        except zenoh.ZError:  # not listening yet
+            time.sleep(0.1)
+    raise AssertionError(f"{service} never declared {key} within {timeout} s")
+
+
 def run_service(name: str, path: Path, timeout: float = 30.0) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-m", f"rthm.services.{name}", "--config", str(path)],
                           capture_output=True, text=True, timeout=timeout)
@@ -70,7 +95,7 @@ def test_a_service_shuts_down_on_a_signal_within_its_limit(tmp_path: Path, sig: 
     proc = subprocess.Popen([sys.executable, "-m", "rthm.services.rig", "--config", str(path)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        time.sleep(4.0)  # let it come up and stream
+        wait_for_token(port, "lab", "rig", proc)  # up and streaming
         assert proc.poll() is None
         sent = time.monotonic()
         proc.send_signal(sig)
@@ -124,8 +149,8 @@ def test_more_signals_never_cut_the_actuations_safe_hold_short(tmp_path: Path) -
     proc = subprocess.Popen([sys.executable, "-m", "rthm.services.actuation", "--config",
                              str(path)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
-    time.sleep(1.0)  # its session listens before ours connects
     try:
+        wait_for_token(port, rig, "actuation", proc)  # its session listens, set up
         with zenoh.open(zs.zenoh_config()) as session:
             sub = session.declare_subscriber(
                 f"rthm/{rig}/motor_cmd",
