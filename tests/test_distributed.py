@@ -286,7 +286,7 @@ def test_malformed_payloads_on_every_input_stream_are_counted_and_harmless(
             counters = statuses[service]["inboxes"][stream]
             assert counters["bad"] == per_stream, (service, stream, counters)
     # the loop ran on: every motor command in the log is finite and inside the force window
-    from rthm.launcher.collect import read_valid
+    from rthm.logs.tools import read_valid
 
     streams, bad = read_valid(sorted((out / "log").glob("run_*.mcap")))
     assert all(bad[s] == per_stream for s in report["sent"])  # the logger kept them, untouched
@@ -310,7 +310,7 @@ def test_a_hung_substructure_trips_the_staleness_limit(tmp_path: Path) -> None:
     """SIGSTOP: the process lives on and keeps its liveliness token until its lease expires;
     the actuation must not wait for that: its references go stale and it goes safe within one
     loop period after the staleness limit."""
-    from rthm.launcher.collect import read_valid
+    from rthm.logs.tools import read_valid
     from rthm.transport.bus import ServiceSettings
 
     out = tmp_path / "run"

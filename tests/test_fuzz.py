@@ -297,3 +297,28 @@ def test_200_malformed_logs_and_csv_files_end_in_one_line(tmp_path: Path) -> Non
     print(f"215 malformed log/CSV inputs: {outcomes}")
     assert sum(outcomes.values()) >= 200
 
+
+
+def test_the_log_reader_of_a_run_result_takes_a_damaged_log_or_names_it(tmp_path: Path) -> None:
+    """rthm.logs.tools.read_valid, which the launcher's collection reads a test's log with:
+    every damaged segment is read up to its last complete record or refused in one
+    ConfigError; no other exception. The undamaged log gives its messages."""
+    from rthm.config import ConfigError
+    from rthm.logs.tools import read_valid
+
+    rng = np.random.default_rng(21)
+    good = small_log(tmp_path / "good")
+    streams, bad = read_valid([good])
+    assert streams and all(c["t"].size for c in streams.values()) and bad == {}
+    read, refused = 0, 0
+    for i in range(80):
+        path = tmp_path / f"bad_{i}.mcap"
+        path.write_bytes(damaged(rng, good.read_bytes(), i))
+        try:
+            read_valid([path])
+            read += 1
+        except ConfigError as exc:
+            assert "\n" not in str(exc)
+            refused += 1
+    print(f"80 damaged logs: {read} read (recovered up to their damage), {refused} refused")
+    assert read and refused

@@ -203,7 +203,7 @@ def test_a_full_disk_stops_the_test_names_the_cause_and_reports_what_was_logged(
         finally:
             if proc.poll() is None:
                 proc.kill()
-        from rthm.launcher.collect import read_valid
+        from rthm.logs.tools import read_valid
 
         streams, _ = read_valid(sorted(log_dir.glob("run_*.mcap")))  # unfinished: recovered
         last_logged = max(float(streams[s]["t"].max()) for s in ("sense", "state", "motor_cmd"))

@@ -17,8 +17,8 @@ from test_groups import FakeSession
 
 from rthm.cases import resolve
 from rthm.config import ConfigError
-from rthm.launcher.collect import read_valid
 from rthm.launcher.deployment import load_deployment
+from rthm.logs.tools import read_valid
 from rthm.transport import messages
 from rthm.transport.bus import ServiceSettings
 from rthm.transport.security import READS, SERVICE_ROLES, access_policy, check_folder, make_certs

@@ -1,6 +1,6 @@
 """From a test's raw log to a run result: every schema-valid message of the MCAP segments
-(unfinished ones recovered), on the loop's grid, with the baseline and KPIs of any run
-(:mod:`rthm.runtime.evaluate`)."""
+(:func:`rthm.logs.tools.read_valid`, the one reader), on the loop's grid, with the baseline and
+KPIs of any run (:mod:`rthm.runtime.evaluate`)."""
 
 from __future__ import annotations
 
@@ -10,57 +10,7 @@ from typing import Any
 import numpy as np
 
 from rthm.config import Config, ConfigError
-from rthm.transport import messages
-
-
-def read_valid(files: list[Path]) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, int]]:
-    """Every message of the log that passes its stream's schema, as float columns per stream.
-
-    The logger stores payloads untouched, malformed ones included: they are counted per
-    stream and left out here, exactly as the services drop them. A segment the logger could
-    not finish (killed, a full disk) is read up to its last complete record (recovered into a
-    temporary file first, as ``rthm log recover`` does).
-    """
-    import tempfile
-
-    from mcap.reader import make_reader
-
-    from rthm.logs.tools import check_file, recover
-
-    rows: dict[str, list[dict[str, Any]]] = {}
-    bad: dict[str, int] = {}
-    for original in files:
-        with tempfile.TemporaryDirectory(prefix="rthm-recover-") as scratch:
-            path = original
-            try:
-                check_file(original, complete=True)
-            except ConfigError:
-                path = recover(original, Path(scratch) / original.name).out
-            _read_valid_file(path, rows, bad, make_reader)
-    columns: dict[str, dict[str, np.ndarray]] = {}
-    for stream, msgs in rows.items():
-        names = ["t", *(f.name for f in messages.STREAMS[stream].fields if f.kind is not str)]
-        columns[stream] = {n: np.array([float(m[n]) for m in msgs]) for n in names}
-        for f in messages.STREAMS[stream].fields:
-            if f.kind is str:
-                columns[stream][f.name] = np.array([m[f.name] for m in msgs])
-    return columns, bad
-
-
-def _read_valid_file(path: Path, rows: dict[str, list[dict[str, Any]]], bad: dict[str, int],
-                     make_reader: Any) -> None:
-    with path.open("rb") as fh:
-        for _, channel, message in make_reader(fh).iter_messages():
-            try:
-                stream = messages.stream_of(channel.topic)
-            except messages.DecodeError:
-                continue
-            if stream not in messages.STREAMS or channel.topic.count("/") != 2:
-                continue
-            try:
-                rows.setdefault(stream, []).append(messages.decode(stream, message.data))
-            except messages.DecodeError:
-                bad[stream] = bad.get(stream, 0) + 1
+from rthm.logs.tools import read_valid
 
 
 def collect(out: Path, config: Config, case: str) -> Any:

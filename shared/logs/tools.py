@@ -400,6 +400,53 @@ def read_log(path_or_paths: PathLike | Iterable[PathLike]) -> dict[str, StreamDa
     return {key: a.result(key) for key, a in acc.items()}
 
 
+def read_valid(path_or_paths: PathLike | Iterable[PathLike]
+               ) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, int]]:
+    """Every message of the segments (in the order given) that passes its stream's schema, as
+    columns per stream name: floats, and the text fields as arrays of strings.
+
+    The logger stores payloads untouched, malformed ones included: they are counted per
+    stream (the second map) and left out here, exactly as the services drop them. Keys of
+    another shape (status, tokens) are skipped. A segment the logger could not finish
+    (killed, a full disk) is read up to its last complete record, recovered into a temporary
+    file first as ``rthm log recover`` does; a corrupt one is one ConfigError line.
+    """
+    import tempfile
+
+    from rthm.transport import messages
+
+    rows: dict[str, list[dict[str, Any]]] = {}
+    bad: dict[str, int] = {}
+    for original in _paths(path_or_paths):
+        with tempfile.TemporaryDirectory(prefix="rthm-recover-") as scratch:
+            path = original
+            try:
+                check_file(original, complete=True)
+            except ConfigError:
+                path = recover(original, Path(scratch) / original.name).out
+            with _reading(path) as f:
+                for _, channel, message in make_reader(f).iter_messages():
+                    try:
+                        stream = messages.stream_of(channel.topic)
+                    except messages.DecodeError:
+                        continue
+                    if stream not in messages.STREAMS or channel.topic.count("/") != 2:
+                        continue
+                    try:
+                        rows.setdefault(stream, []).append(messages.decode(stream, message.data))
+                    except messages.DecodeError:
+                        bad[stream] = bad.get(stream, 0) + 1
+    columns: dict[str, dict[str, np.ndarray]] = {}
+    for stream, msgs in rows.items():
+        fields = messages.STREAMS[stream].fields
+        names = ["t", *(f.name for f in fields if f.kind is not str)]
+        columns[stream] = {n: np.array([float(m[n]) for m in msgs]) for n in names}
+        for f in fields:
+            if f.kind is str:
+                columns[stream][f.name] = np.array([m[f.name] for m in msgs])
+    return columns, bad
+
+
 def read_metadata(path_or_paths: PathLike | Iterable[PathLike]) -> list[tuple[str, dict[str, str]]]:
     """``(name, entries)`` of every metadata record of the finished segments, in file order."""
     out: list[tuple[str, dict[str, str]]] = []
