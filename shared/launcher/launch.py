@@ -39,6 +39,7 @@ from rthm.launcher.deployment import (
     load_deployment,
     service_settings,
 )
+from rthm.launcher.processes import Processes
 from rthm.rig.hardware import VIRTUAL, calibration_overrides
 from rthm.transport import messages
 from rthm.transport.bus import (
@@ -174,7 +175,8 @@ class Launcher:
         self.orchestrating = host == dep.orchestrator
         self.startup = startup
         self.extra = service_settings or {}
-        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self.children = Processes()
+        self.procs = self.children.procs  # name (members joined by +) → process
         self.status_line = sys.stderr.isatty() and not os.environ.get("CI") \
             if status_line is None else status_line
         self.alive: set[str] = set()
@@ -197,7 +199,6 @@ class Launcher:
         name = "+".join(members)
         logs = self.out / "logs"
         logs.mkdir(parents=True, exist_ok=True)
-        err = (logs / f"{name}.log").open("wb")
         if len(members) == 1:
             argv = ["-m", f"rthm.services.{name}", "--config", str(paths[0])]
         else:
@@ -206,9 +207,9 @@ class Launcher:
         # its own session, so that a Ctrl-C at the terminal reaches only this launcher, which
         # stops the services in their safe order; bound to this launcher's life all the same
         # (rthm.transport.bus.bind_to_launcher: a SIGKILLed launcher leaves no service behind)
-        self.procs[name] = subprocess.Popen(
-            [sys.executable, *argv], stdout=err, stderr=subprocess.STDOUT,
-            start_new_session=True, env={**os.environ, LAUNCHER_ENV: str(os.getpid())},
+        self.children.spawn(
+            name, argv, logs / f"{name}.log", start_new_session=True,
+            env={**os.environ, LAUNCHER_ENV: str(os.getpid())},
             # the --out folder's lock: held until the last service is gone, too
             pass_fds=(self.lock_fd,) if self.lock_fd is not None else (),
         )
@@ -221,20 +222,7 @@ class Launcher:
         return None
 
     def _terminate(self, names: list[str], timeout: float = 5.0) -> None:
-        for name in names:
-            p = self.procs.get(name)
-            if p is not None and p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + timeout
-        for name in names:
-            p = self.procs.get(name)
-            if p is None:
-                continue
-            try:
-                p.wait(max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+        self.children.terminate(names, timeout)
 
     def _grace(self, process: str | None) -> float:
         """s a process may take to shut down before it forces itself out (rthm.transport.bus), plus
@@ -434,6 +422,7 @@ class Launcher:
                 self._terminate(order, timeout=max([5.0, *map(self._grace, order)]))
                 rest = [n for n in self.procs if n not in order and n != first]
                 self._terminate(rest, timeout=max([5.0, *map(self._grace, rest)]))
+                self.children.close()
                 failed = [(n, p.returncode) for n, p in self.procs.items()
                           if p.returncode not in (0, None)]
                 if self.orchestrating and code == 0 and failed and sys.exc_info()[0] is None:

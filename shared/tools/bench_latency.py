@@ -101,10 +101,11 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
 
+from rthm.launcher.processes import Processes
 from rthm.transport.bus import Service, ZenohSettings
 
 RIG = "bench"
@@ -239,14 +240,15 @@ class Children:
 
     A child touches its ``ready`` file once it is subscribed and writes its ``result`` file
     before it exits. Leaving the ``with`` block ends every child still running by its PID:
-    SIGTERM (children close their session and write their result), SIGKILL after ``grace``.
+    SIGTERM (children close their session and write their result), SIGKILL after ``grace``
+    (:class:`rthm.launcher.processes.Processes`, the launcher's supervisor).
     """
 
     def __init__(self, work: Path, *, grace: float = 5.0) -> None:
         self.work = work
         self.grace = grace
-        self.procs: dict[str, subprocess.Popen[bytes]] = {}
-        self._logs: dict[str, IO[bytes]] = {}
+        self.children = Processes()
+        self.procs = self.children.procs
         self.hosts: dict[str, str] = {}  # member name → the child process that runs it
 
     def __enter__(self) -> Children:
@@ -264,12 +266,9 @@ class Children:
                 "result": str(self._path(name, "result.json")), **spec}
         spec_path = self._path(name, "spec.json")
         spec_path.write_text(json.dumps(full, indent=1))
-        self._logs[name] = open(self._path(name, "log"), "wb")  # closed by close()
-        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-        self.procs[name] = subprocess.Popen(
-            [sys.executable, "-m", "rthm.tools.bench_latency", str(spec_path)],
-            stdin=subprocess.DEVNULL, stdout=self._logs[name], stderr=subprocess.STDOUT, env=env,
-        )
+        self.children.spawn(name, ["-m", "rthm.tools.bench_latency", str(spec_path)],
+                            self._path(name, "log"), env={**os.environ, "PYTHONUNBUFFERED": "1"},
+                            stdin=subprocess.DEVNULL)
 
     def tail(self, name: str, size: int = 3000) -> str:
         path = self._path(name, "log")
@@ -300,25 +299,9 @@ class Children:
             raise RuntimeError(f"bench child {name} exited with {rc}:\n{self.tail(name)}")
 
     def stop(self, *names: str, wait: float = 0.0) -> None:
-        """Give the children ``wait`` s to end by themselves, then SIGTERM, then SIGKILL."""
-        deadline = time.monotonic() + wait
-        for name in names:
-            p = self.procs[name]
-            if p.poll() is None:
-                try:
-                    p.wait(max(deadline - time.monotonic(), 0.0))
-                except subprocess.TimeoutExpired:
-                    pass
-        running = [self.procs[n] for n in names if self.procs[n].poll() is None]
-        for p in running:
-            p.terminate()  # SIGTERM to this PID: the child closes its session and reports
-        deadline = time.monotonic() + self.grace
-        for p in running:
-            try:
-                p.wait(max(deadline - time.monotonic(), 0.1))
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+        """Give the children ``wait`` s to end by themselves, then SIGTERM (the child closes
+        its session and reports), then SIGKILL after ``grace``."""
+        self.children.terminate(names, self.grace, patience=wait)
 
     def result(self, name: str) -> dict[str, Any]:
         path = self._path(name, "result.json")
@@ -334,8 +317,7 @@ class Children:
 
     def close(self) -> None:
         self.stop(*self.procs)
-        for f in self._logs.values():
-            f.close()
+        self.children.close()
 
 
 # --- child roles ---------------------------------------------------------------------------
