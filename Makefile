@@ -25,7 +25,7 @@ demo-mil: $(BIN)/.installed
 test: $(BIN)/.installed
 	$(BIN)/ruff check .
 	$(BIN)/mypy
-	$(BIN)/python -m pytest -q -n 2 -m "not zenoh" --durations=10; rc=$$?; \
+	$(BIN)/python -m pytest -q -n 2 -m "not zenoh and not bench" --durations=10; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no tests: treating as a failure"; exit 1; fi; \
 	[ $$rc -eq 0 ] || exit $$rc; \
 	$(BIN)/python -m pytest -q -m "zenoh and not bench" --durations=20; rc=$$?; \
@@ -36,7 +36,9 @@ test: $(BIN)/.installed
 # separate distributed runs with their targets (about 6 minutes)
 bench: $(BIN)/.installed
 	$(BIN)/rthm bench mil
-	$(BIN)/python -m pytest -q -s -m bench tests/test_delay_injection.py
+	$(BIN)/python -m pytest -q -s -m bench tests/test_delay_injection.py; rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "pytest collected no bench tests: treating as a failure"; exit 1; fi; \
+	exit $$rc
 
 docs: $(BIN)/.installed
 	$(BIN)/rthm config docs --write docs/configuration.md

@@ -51,14 +51,32 @@ def _modules() -> dict[str, Path]:
 MODULES = _modules()
 
 
-def _imports(path: Path) -> list[tuple[int, str, str | None]]:
-    """(line, module imported, name taken from it or None) for every rthm import."""
+def _absolute(node: ast.ImportFrom, module: str, is_package: bool) -> str | None:
+    """The module a ``from`` import names, relative ones resolved against ``module``."""
+    if node.level == 0:
+        return node.module
+    base = module.split(".") if is_package else module.split(".")[:-1]
+    base = base[:len(base) - (node.level - 1)]
+    return ".".join([*base, *([node.module] if node.module else [])])
+
+
+def _imports(path: Path, module: str = "rthm.x") -> list[tuple[int, str, str | None]]:
+    """(line, module imported, name taken from it or None) for every rthm import, relative
+    ones resolved; ``importlib.import_module("rthm…")`` of a literal name counts too."""
     out: list[tuple[int, str, str | None]] = []
+    is_package = path.name == "__init__.py"
     for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) \
+                and node.func.attr == "import_module" and node.args \
+                and isinstance(node.args[0], ast.Constant) \
+                and str(node.args[0].value).startswith("rthm."):
+            out.append((node.lineno, str(node.args[0].value), None))
         if isinstance(node, ast.Import):
             out += [(node.lineno, a.name, None) for a in node.names if a.name.startswith("rthm")]
-        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module \
-                and node.module.split(".")[0] == "rthm":
+        elif isinstance(node, ast.ImportFrom) \
+                and (target := _absolute(node, module, is_package)) \
+                and target.split(".")[0] == "rthm":
+            node.module = target
             for a in node.names:
                 sub = f"{node.module}.{a.name}"
                 # ``from rthm.transport import messages`` imports the module rthm.transport.messages
@@ -80,7 +98,7 @@ def test_no_import_of_a_higher_layer_or_a_private_name(module: str) -> None:
     own = _rank(module)
     assert own is not None
     wrong = []
-    for line, target, name in _imports(MODULES[module]):
+    for line, target, name in _imports(MODULES[module], module):
         rank = _rank(target)
         if target != "rthm" and rank is not None and rank > own:
             wrong.append(f"line {line}: {target} (layer {rank} above {own})")
@@ -90,7 +108,7 @@ def test_no_import_of_a_higher_layer_or_a_private_name(module: str) -> None:
 
 
 def test_no_import_cycle() -> None:
-    graph = {m: {t for _, t, _ in _imports(p) if t in MODULES and t != m}
+    graph = {m: {t for _, t, _ in _imports(p, m) if t in MODULES and t != m}
              for m, p in MODULES.items()}
     cycles: list[list[str]] = []
     state: dict[str, int] = {}  # 1 on the stack, 2 done
@@ -114,8 +132,12 @@ def test_the_checker_sees_a_violation(tmp_path: Path) -> None:
     """The rules can fail: a lazy import of the launcher from a block, of a private name."""
     bad = tmp_path / "bad.py"
     bad.write_text("def f():\n    from rthm.launcher.launch import Launcher\n"
-                   "    from rthm.runtime.mil import _motor_backend\n")
-    found = _imports(bad)
+                   "    from rthm.runtime.mil import _motor_backend\n"
+                   "    from ..tools import sweep\n"
+                   "    import importlib; importlib.import_module('rthm.cli')\n")
+    found = _imports(bad, "rthm.blocks.kpis")
     assert (2, "rthm.launcher.launch", "Launcher") in found
+    assert (4, "rthm.tools.sweep", None) in found  # relative, resolved
+    assert (5, "rthm.cli", None) in found
     assert _rank("rthm.launcher.launch") > _rank("rthm.blocks.kpis")  # type: ignore[operator]
     assert any(_private(name) for _, _, name in found)

@@ -172,8 +172,11 @@ def load_deployment(path: Path, hardware: dict[str, Any] | None = None) -> Deplo
         raise ConfigError(f"{path}: no [hosts.NAME] table")
     everything = [s for h in hosts.values() for s in h.services]
     for s in SERVICE_NAMES:
-        if everything.count(s) != 1 and (s in REQUIRED or everything.count(s) > 1):
+        if s in REQUIRED and everything.count(s) != 1:
             raise ConfigError(f"{path}: service {s!r} must run on exactly one host "
+                              f"(found {everything.count(s)})")
+        if everything.count(s) > 1:
+            raise ConfigError(f"{path}: service {s!r} may run on one host at most "
                               f"(found {everything.count(s)})")
     orchestrator = dep.get("orchestrator", next(iter(hosts)))
     if not isinstance(orchestrator, str) or orchestrator not in hosts:

@@ -134,10 +134,13 @@ class StealMeter:
             self.seconds.append((self.clock(), max(0.0, now - last)))
             last = now
 
-    def kpis(self, latency_t: np.ndarray, latency: np.ndarray) -> dict[str, Any] | None:
-        """Stolen time over the test and how many latency spikes (beyond five times the
-        median) fell in a second the host stole from; None with no measurement."""
-        inside = [(t, s) for t, s in self.seconds if t > 0.0]
+    def kpis(self, latency_t: np.ndarray, latency: np.ndarray,
+             duration: float) -> dict[str, Any] | None:
+        """Stolen time over the test (rig time 0 to ``duration``) and how many latency spikes
+        (beyond five times the median) fell in a second the host stole from, or within
+        ``SPIKE_REACH`` of one; None with no measurement."""
+        # the seconds that began before the end of the test
+        inside = [(t, s) for t, s in self.seconds if 0.0 < t < duration + self.PERIOD]
         if not inside:
             return None
         ends = np.array([t for t, _ in inside])
@@ -145,15 +148,17 @@ class StealMeter:
         spikes = latency_t[latency > 5.0 * np.median(latency)] if latency.size else latency_t
         hit = 0
         for t in spikes:
-            i = int(np.searchsorted(ends, t))  # the second [ends[i] - 1, ends[i]] holds t
-            near = stolen[max(0, i - 1):i + 2]
-            hit += bool(near.size and near.max() > STOLEN)
+            # the seconds (ends - PERIOD, ends] that overlap [t - SPIKE_REACH, t]: a round
+            # trip reported at t went through the SPIKE_REACH before it
+            overlap = (ends > t - SPIKE_REACH) & (ends - self.PERIOD <= t)
+            hit += bool(np.any(stolen[overlap] > STOLEN))
         return {"total": float(stolen.sum()), "seconds": int(np.sum(stolen > STOLEN)),
                 "max_per_second": float(stolen.max()), "spikes": int(spikes.size),
                 "spikes_in_stolen_seconds": hit}
 
 
 STOLEN = 0.005  # s in a second: a second the host took CPU time from (above the counter's tick)
+SPIKE_REACH = 0.1  # s before a spike's sample time that its round trip can have been held up
 
 
 class Launcher:
@@ -387,7 +392,8 @@ class Launcher:
             code = 1
             self.steal = StealMeter(lambda: time.monotonic() - epoch)
             try:
-                self.steal.start()
+                if self.orchestrating:  # the host the test is judged on: the rig's
+                    self.steal.start()
                 for members in self.host.processes:
                     self._spawn(members, [
                         service_file(self.out, name, self.dep, self.host, self.config, epoch,
@@ -402,7 +408,6 @@ class Launcher:
                 raise
             finally:
                 cleaning.set()
-                self.steal.stop()
                 if self.orchestrating and code != 0:
                     # on every way out but a normal stop, every host's actuation goes safe
                     try:
@@ -423,6 +428,7 @@ class Launcher:
                 rest = [n for n in self.procs if n not in order and n != first]
                 self._terminate(rest, timeout=max([5.0, *map(self._grace, rest)]))
                 self.children.close()
+                self.steal.stop()  # after the safe sequence: a measurement never comes first
                 failed = [(n, p.returncode) for n, p in self.procs.items()
                           if p.returncode not in (0, None)]
                 if self.orchestrating and code == 0 and failed and sys.exc_info()[0] is None:
@@ -609,12 +615,7 @@ def cmd_launch(args: Any) -> int:
     if code != 0:
         return _report_incomplete(launcher, out, config, name, code, report=not args.no_report)
     result = collect(out, config, name)
-    if "latency" in result.kpis:
-        lat_t, lat = result.signals["t"], result.signals["latency"]
-        ok = np.isfinite(lat)
-        stolen = launcher.steal.kpis(lat_t[ok], lat[ok])
-        if stolen is not None:
-            result.kpis["host_steal"] = stolen
+    _add_host_steal(launcher, result, config.run.duration)
     report = write_run(result, out, report=not args.no_report)
     from rthm.results.output import summary_lines
 
@@ -686,11 +687,24 @@ def _report_incomplete(launcher: Launcher, out: Path, config: Config, name: str,
         print(f"rthm launch: no report of the incomplete run: {exc}", file=sys.stderr)
         return code
     result.kpis["ended"] = ended
+    _add_host_steal(launcher, result, short.duration)
     path = write_run(result, out, report=report)
     print(f"rthm launch: incomplete run ({launcher.problem}, at rig time "
           f"{launcher.ended_at:.2f} s): report of the data up to then: {path or out}",
           file=sys.stderr)
     return code
+
+
+def _add_host_steal(launcher: Launcher, result: Any, duration: float) -> None:
+    """``host_steal`` in the KPIs: what the orchestrator's host lost to its hypervisor."""
+    meter = getattr(launcher, "steal", None)
+    lat = result.signals.get("latency")
+    if meter is None or lat is None:
+        return
+    ok = np.isfinite(lat)
+    stolen = meter.kpis(result.signals["t"][ok], lat[ok], duration)
+    if stolen is not None:
+        result.kpis["host_steal"] = stolen
 
 
 _RECORD = re.compile(r"^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3} \S+ ([A-Z]+) ")

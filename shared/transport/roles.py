@@ -22,7 +22,9 @@ class Role:
     """One service: its name, the streams it subscribes to (``control`` included, or
     :data:`ALL`), whether every deployment must run it, and its rank in the safe shutdown
     (the lowest is made safe and stopped first; the highest, the logger's, closes the log after
-    everything else has stopped)."""
+    everything else has stopped). A group (``rthm service a+b``) stops its members one by one
+    in this order; the launcher, across processes, in three tiers: the actuation, then the
+    ranks between (together), then the last."""
 
     name: str
     reads: tuple[str, ...]
