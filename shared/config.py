@@ -640,15 +640,17 @@ def _check_reference(c: Config) -> None:
             )
 
 
-def load_toml(path: Path) -> dict[str, Any]:
-    """Read a TOML file into nested tables, with one clear line on failure."""
+def load_toml(path: Path, *, missing: str = "no such case or file",
+              kind: str = "case file") -> dict[str, Any]:
+    """Read a TOML file into nested tables, with one clear line on failure (``missing``:
+    what a file that is not there is called; ``kind``: what the file should be)."""
     try:
         with path.open("rb") as fh:
             return tomllib.load(fh)
     except FileNotFoundError:
-        raise ConfigError(f"no such case or file: {path}") from None
+        raise ConfigError(f"{missing}: {path}") from None
     except IsADirectoryError:
-        raise ConfigError(f"{path} is a directory, not a case file") from None
+        raise ConfigError(f"{path} is a directory, not a {kind}") from None
     except UnicodeDecodeError as exc:
         raise ConfigError(
             f"{path}: not UTF-8 text (TOML must be UTF-8): byte {exc.start}"

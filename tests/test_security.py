@@ -21,7 +21,8 @@ from rthm.launcher.deployment import load_deployment
 from rthm.logs.tools import read_valid
 from rthm.transport import messages
 from rthm.transport.bus import ServiceSettings
-from rthm.transport.security import READS, SERVICE_ROLES, access_policy, check_folder, make_certs
+from rthm.transport.roles import SERVICE_NAMES
+from rthm.transport.security import READS, access_policy, check_folder, make_certs
 
 ROOT = Path(__file__).resolve().parent
 RTHM = [sys.executable, "-m", "rthm.cli"]
@@ -118,7 +119,7 @@ def test_every_service_subscribes_only_to_what_the_policy_lets_it_read() -> None
         svc.setup()
         assert {*svc.inboxes, "control"} <= set(READS[svc.name]), svc.name
         svc.close()
-    assert set(READS) == {*SERVICE_ROLES, "launcher"}
+    assert set(READS) == {*SERVICE_NAMES, "launcher"}
     assert READS["logger"] == ("**",)  # the logger reads everything
 
 
@@ -161,7 +162,7 @@ def attacked_run(tmp: Path, *, secure: bool) -> tuple[subprocess.CompletedProces
                 f"{'tls' if secure else 'tcp'}/127.0.0.1:{port}", f"at{port}", "5",
                 str(tmp / "attack.json")]
     if secure:
-        make_certs(tmp / "certs", roles=["router", "launcher", *SERVICE_ROLES])
+        make_certs(tmp / "certs", roles=["router", "launcher", *SERVICE_NAMES])
         make_certs(tmp / "other", roles=["actuation"])  # a certificate of another CA
         c = tmp / "certs"
         attacker += [str(c / "ca.pem"), str(c / "launcher.pem"), str(c / "launcher.key"),

@@ -24,21 +24,18 @@ from __future__ import annotations
 
 import os
 import re
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from rthm.config import ConfigError
+from rthm.config import ConfigError, load_toml
 from rthm.rig.hardware import (
     VIRTUAL,
     HardwareConfig,
     hardware_from_dict,
     require_ports,
 )
-from rthm.transport.bus import (
-    settings_from_dict,
-)
+from rthm.transport.bus import settings_from_dict
 from rthm.transport.roles import REQUIRED, SERVICE_NAMES
 
 
@@ -111,12 +108,7 @@ def _is_endpoint(value: Any) -> bool:
 def load_deployment(path: Path, hardware: dict[str, Any] | None = None) -> Deployment:
     """A deployment file, checked whole; ``hardware`` overrides keys of its ``[hardware]``
     table (``rthm launch --set-hardware``)."""
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"no such deployment file: {path}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    data = load_toml(path, missing="no such deployment file", kind="deployment file")
     known = {"deployment": {"rig", "orchestrator"},
              "zenoh": {"mode", "hub", "router", "lease"}}
     for top in data:

@@ -226,9 +226,6 @@ class Launcher:
                 return name
         return None
 
-    def _terminate(self, names: list[str], timeout: float = 5.0) -> None:
-        self.children.terminate(names, timeout)
-
     def _grace(self, process: str | None) -> float:
         """s a process may take to shut down before it forces itself out (rthm.transport.bus), plus
         a second: the launcher waits that long before it kills it."""
@@ -416,7 +413,8 @@ class Launcher:
                         pass
                 # the actuation first, given its stop time to hold and disable, then the rest
                 first = self._process_of("actuation")
-                self._terminate([first] if first else [], timeout=max(8.0, self._grace(first)))
+                self.children.terminate([first] if first else [],
+                                        timeout=max(8.0, self._grace(first)))
                 order: list[str] = []
                 # the actuation went first; the last rank (the logger) stops after the rest,
                 # so that the log holds the end
@@ -424,9 +422,9 @@ class Launcher:
                     key = self._process_of(service)
                     if key is not None and key != first and key not in order:
                         order.append(key)
-                self._terminate(order, timeout=max([5.0, *map(self._grace, order)]))
+                self.children.terminate(order, timeout=max([5.0, *map(self._grace, order)]))
                 rest = [n for n in self.procs if n not in order and n != first]
-                self._terminate(rest, timeout=max([5.0, *map(self._grace, rest)]))
+                self.children.terminate(rest, timeout=max([5.0, *map(self._grace, rest)]))
                 self.children.close()
                 self.steal.stop()  # after the safe sequence: a measurement never comes first
                 failed = [(n, p.returncode) for n, p in self.procs.items()

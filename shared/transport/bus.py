@@ -22,7 +22,6 @@ import signal
 import sys
 import threading
 import time
-import tomllib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,7 +31,7 @@ from typing import Any
 import msgpack
 import zenoh
 
-from rthm.config import Config, ConfigError, from_dict
+from rthm.config import Config, ConfigError, from_dict, load_toml
 from rthm.transport import messages
 from rthm.transport.roles import SAFETY_ORDER
 
@@ -194,12 +193,8 @@ def settings_from_dict(data: dict[str, Any]) -> ServiceSettings:
 
 def load_service_file(path: Path) -> tuple[ServiceSettings, Config]:
     """A service configuration file: ``[service]``, ``[zenoh]`` and the case's tables."""
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"no such service configuration: {path}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    data = load_toml(path, missing="no such service configuration",
+                     kind="service configuration")
     settings = settings_from_dict(data)
     case = {k: v for k, v in data.items() if k not in ("service", "zenoh", "hardware")}
     return settings, from_dict(case)

@@ -33,8 +33,7 @@ from rthm.config import ConfigError
 from rthm.transport import messages
 from rthm.transport.roles import ALL, SERVICE_NAMES, SERVICES
 
-SERVICE_ROLES = SERVICE_NAMES
-ROLES = (*SERVICE_ROLES, "launcher", "router")
+ROLES = (*SERVICE_NAMES, "launcher", "router")
 """The identities of a deployment that runs each service in its own process; a process of
 several services (``sensing+estimation+actuation``) is one identity of that name."""
 
@@ -81,7 +80,7 @@ def access_policy(rig: str, processes: Iterable[str], hosts: Iterable[str]) -> d
     base = f"rthm/{rig}"
     rules: list[dict[str, Any]] = []
     owned: dict[str, list[str]] = {}
-    for role in (*SERVICE_ROLES, "launcher"):
+    for role in (*SERVICE_NAMES, "launcher"):
         own = owned.setdefault(role, [])
         writes = [s.key(rig) for s in messages.STREAMS.values() if s.publisher == role]
         if writes:
