@@ -18,6 +18,7 @@ import time
 from rthm.blocks.horizon import HorizonEstimator
 from rthm.runtime.loop import Estimate, ReferenceBuffer
 from rthm.runtime.supervisor import MotorCommand, Supervisor
+from rthm.transport import messages
 from rthm.transport.bus import Service, main_for
 
 LAST_WORDS_GRACE = 0.2  # s between the forced disable and the forced exit
@@ -76,12 +77,7 @@ class ActuationService(Service):
         if msg is None:
             return False
         self._version = version
-        self.supervisor.estimate(Estimate(
-            t=msg["t"], theta_w=msg["theta_w"], theta_w_pred=msg["theta_w_pred"],
-            x_P_hat=msg["x_P_hat"], x_pred=msg["x_pred"], force_hat=msg["force_hat"],
-            force_meas=msg["force_meas"], theta_M=msg["theta_M"], horizon=msg["horizon"],
-            horizon_sub=msg["horizon_sub"],
-        ), self.clock.now())
+        self.supervisor.estimate(messages.as_dataclass(Estimate, msg), self.clock.now())
         return True
 
     def _newest(self) -> tuple[float, float] | None:

@@ -2,10 +2,9 @@
 
 The local path's horizon is the actuator delay: the rig's online measurement (the
 ``actuator`` stream) with ``predictor.horizon_source = "measured"``, starting from
-``predictor.horizon``; ``predictor.horizon`` itself with ``"typed"``; ``service.actuator_delay``
-(≥ 0) overrides both. The substructure's input is predicted by that plus the loop latency
-the actuation measures (the ``latency`` stream), smoothed; ``service.fixed_horizon`` (or
-``predictor.adaptive = false``) turns the adaptation off, leaving ``horizon +
+``predictor.horizon``; ``predictor.horizon`` itself with ``"typed"``. The substructure's input
+is predicted by that plus the loop latency the actuation measures (the ``latency`` stream),
+smoothed; ``predictor.adaptive = false`` turns the adaptation off, leaving ``horizon +
 predictor.fixed_latency``.
 """
 
@@ -14,6 +13,7 @@ from __future__ import annotations
 from rthm.cases import initial_tension
 from rthm.rig.interface import rest_position
 from rthm.runtime.loop import Estimation, Measurement
+from rthm.transport import messages
 from rthm.transport.bus import Service, main_for
 
 FUTURE_TOLERANCE = 1.0  # s: an actuator message dated further ahead of the state is refused
@@ -31,17 +31,12 @@ class EstimationService(Service):
         # wrong clock) must not shadow the rig's own
         self.actuator = self.subscribe("actuator", history=64, keep_older=True)
         # the local horizon follows the rig's measured actuator delay unless it is typed in
-        self.follow_delay = c.predictor.horizon_source == "measured" and \
-            self.settings.actuator_delay < 0
+        self.follow_delay = c.predictor.horizon_source == "measured"
         self.delay: float | None = None  # the newest measured actuator delay [s]
         self._version = 0
         self._lat_version = 0
         x_ref = rest_position(c.rig, initial_tension(c), attached=c.run.mode != "free_decay")
-        delay = self.settings.actuator_delay
-        self.estimation = Estimation(
-            c, x_ref=x_ref, adaptive=c.predictor.adaptive and not self.settings.fixed_horizon,
-            actuator_delay=None if delay < 0 else delay,
-        )
+        self.estimation = Estimation(c, x_ref=x_ref, adaptive=c.predictor.adaptive)
         self.state = "running"
 
     def wait(self) -> None:
@@ -66,14 +61,8 @@ class EstimationService(Service):
                     self.delay = act["delay"]
             if self.delay is not None:
                 self.estimation.set_actuator_delay(self.delay)  # bounded, rate-limited
-        e = self.estimation.step(Measurement(
-            t=msg["t"], theta_e=msg["theta_e"], x_us=msg["x_us"], force_meas=msg["force_meas"],
-            theta_M=msg["theta_M"],
-        ))
-        self.publish("predicted", e.t, theta_w=e.theta_w, theta_w_pred=e.theta_w_pred,
-                     x_P_hat=e.x_P_hat, x_pred=e.x_pred, force_hat=e.force_hat,
-                     force_meas=e.force_meas, theta_M=e.theta_M, horizon=e.horizon,
-                     horizon_sub=e.horizon_sub)
+        e = self.estimation.step(messages.as_dataclass(Measurement, msg))
+        self.publish("predicted", e.t, **messages.values_of("predicted", e))
         return True
 
     def status(self) -> dict[str, object]:

@@ -115,9 +115,28 @@ def _emit(text: str, write: str | None) -> int:
     return 0
 
 
+def configuration_reference() -> str:
+    """docs/configuration.md: every table rthm reads, from its one schema (rthm.config.param
+    fields): the case's, then a deployment file's, a service's and the hardware's."""
+    from rthm.launcher.deployment import deployment_documentation
+    from rthm.rig.hardware import hardware_documentation
+    from rthm.transport.bus import settings_documentation
+
+    return "\n".join([
+        documentation(), "# Deployment and service tables", "",
+        "A deployment file (`rthm launch DEPLOYMENT`, docs/deploy.md) has `[deployment]`, "
+        "`[zenoh]`, one `[hosts.NAME]` per host, optional `[settings.SERVICE]` tables "
+        "(`[settings.\"*\"]` for every service; the keys of `[service]` below, which "
+        "`--service-set SERVICE.key=value` overrides), an optional `[hardware]` table and an "
+        "optional `[security]` table. The launcher writes each service's configuration file "
+        "from it: `[service]`, `[zenoh]`, `[hardware]` for the rig, then the case's tables.",
+        "", *deployment_documentation(), *settings_documentation(),
+        *hardware_documentation()])
+
+
 def cmd_config(args: argparse.Namespace) -> int:
     if args.action == "docs":
-        return _emit(documentation() + "\n", args.write)
+        return _emit(configuration_reference() + "\n", args.write)
     from rthm.cases import resolve
 
     if not args.case:
@@ -286,12 +305,13 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--duration", type=float, help="override run.duration [s]")
     sp.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     sp.add_argument("--service-set", action="append", default=[], metavar="SERVICE.KEY=VALUE",
-                    help="service setting, e.g. estimation.fixed_horizon=true or *.staleness=0.2")
+                    help="service setting, e.g. actuation.staleness=0.3 or *.stop_timeout=5")
     sp.add_argument("--set-hardware", action="append", default=[], metavar="KEY=VALUE",
                     help="override a key of the deployment's [hardware] table, e.g. "
                          "motor_port=/tmp/rthm-motor (docs/hardware.md)")
     sp.add_argument("--startup", type=float, default=20.0,
-                    help="seconds the services get to come up before rig time 0")
+                    help="the longest wait for every service of the deployment to come up "
+                         "[s]; the test starts 3 s after the last one is up")
     sp.add_argument("--out", help="output directory (default runs/launch_CASE)")
     sp.add_argument("--no-report", action="store_true")
     sp.set_defaults(func=cmd_launch)

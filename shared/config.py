@@ -48,6 +48,12 @@ def _p(
     return field(default=default, metadata=meta)
 
 
+param = _p
+"""A field of any configuration table (case, service, zenoh, deployment, hardware): its
+default, unit, meaning and admissible range, in one place. :func:`section_from_dict`
+validates a table of such fields, :func:`reference_table` documents it."""
+
+
 MODES = ("hybrid", "force_tracking", "decay", "free_decay")
 
 
@@ -372,6 +378,11 @@ def _coerce(key: str, value: Any, f: dataclasses.Field[Any]) -> Any:
         ):
             raise ConfigError(f"{key} must be a list of finite numbers (got {value!r})")
         return [float(v) for v in value]
+    if kind in ("tuple[str, ...]", "list[str]"):
+        if not isinstance(value, list | tuple) or not all(isinstance(v, str) and v
+                                                          for v in value):
+            raise ConfigError(f"{key} must be a list of non-empty strings (got {value!r})")
+        return tuple(value) if kind.startswith("tuple") else list(value)
     raise AssertionError(f"unhandled field type {kind} for {key}")
 
 
@@ -396,7 +407,10 @@ def _check_range(key: str, value: Any, meta: Mapping[str, Any]) -> None:
             raise ConfigError(f"{key} must be <= {hi:g}{unit_s} (got {value!r})")
 
 
-def _section_from_dict(name: str, cls: type, data: Mapping[str, Any]) -> Any:
+def section_from_dict(name: str, cls: type, data: Mapping[str, Any]) -> Any:
+    """One table of ``cls`` (fields made with :func:`param`) from ``data``: unknown keys, wrong
+    types, non-finite numbers and values out of range are one :class:`ConfigError` line
+    naming ``name.key``; missing keys take their defaults."""
     if not isinstance(data, Mapping):
         raise ConfigError(f"[{name}] must be a table (got {data!r})")
     known = {f.name: f for f in fields(cls)}
@@ -417,7 +431,7 @@ def from_dict(data: Mapping[str, Any]) -> Config:
     for name, table in data.items():
         if name not in SECTIONS:
             raise ConfigError(f"unknown section [{name}]{_suggest(name, list(SECTIONS))}")
-        sections[name] = _section_from_dict(name, SECTIONS[name], table)
+        sections[name] = section_from_dict(name, SECTIONS[name], table)
     config = Config(**sections)
     validate(config)
     return config
@@ -727,26 +741,32 @@ def documentation() -> str:
         "",
     ]
     for name, cls in SECTIONS.items():
-        doc = (cls.__doc__ or "").strip()
-        out.append(f"## [{name}]")
-        out.append("")
-        if doc and not doc.startswith(cls.__name__ + "("):
-            out += [doc, ""]
-        out.append("| key | unit | default | range | meaning |")
-        out.append("|---|---|---|---|---|")
-        for f in fields(cls):
-            m = f.metadata
-            default = _default_of(f)
-            rng = ""
-            if m["choices"]:
-                rng = " / ".join(m["choices"])
-            elif m["lo"] is not None or m["hi"] is not None:
-                lo = "" if m["lo"] is None else f"{'>' if m['lo_open'] else '>='} {m['lo']:g}"
-                hi = "" if m["hi"] is None else f"{'<' if m['hi_open'] else '<='} {m['hi']:g}"
-                rng = ", ".join(s for s in (lo, hi) if s)
-            out.append(
-                f"| `{name}.{f.name}` | {m['unit']} | `{_toml_value(default)}` | {rng} "
-                f"| {m['doc']} |"
-            )
-        out.append("")
+        out += reference_table(name, cls)
     return "\n".join(out)
+
+
+def reference_table(name: str, cls: type, title: str | None = None) -> list[str]:
+    """The Markdown reference of one table of :func:`param` fields: a heading, the class's
+    docstring, then each key with its unit, default, range and meaning."""
+    out = [f"## {title or f'[{name}]'}", ""]
+    doc = (cls.__doc__ or "").strip()
+    if doc and not doc.startswith(cls.__name__ + "("):
+        out += [" ".join(doc.split()), ""]
+    out.append("| key | unit | default | range | meaning |")
+    out.append("|---|---|---|---|---|")
+    for f in fields(cls):
+        if "unit" not in f.metadata:
+            continue  # not a key of the table (a nested table, filled in elsewhere)
+        m = f.metadata
+        default = _default_of(f)
+        rng = ""
+        if m["choices"]:
+            rng = " / ".join(m["choices"])
+        elif m["lo"] is not None or m["hi"] is not None:
+            lo = "" if m["lo"] is None else f"{'>' if m['lo_open'] else '>='} {m['lo']:g}"
+            hi = "" if m["hi"] is None else f"{'<' if m['hi_open'] else '<='} {m['hi']:g}"
+            rng = ", ".join(s for s in (lo, hi) if s)
+        out.append(f"| `{name}.{f.name}` | {m['unit']} | `{_toml_value(default)}` | {rng} "
+                   f"| {m['doc']} |")
+    out.append("")
+    return out

@@ -3,6 +3,9 @@ service for its counters.
 
     python tests/fuzz_client.py HUB RIG PER_STREAM START_DELAY OUT_JSON
 
+It begins START_DELAY seconds after every service of the deployment says in its status that it
+is set up (its subscriptions declared), so that each one sees every payload.
+
 For each stream that a service subscribes to, PER_STREAM payloads cycle through: random bytes,
 msgpack that is not a map, wrong types, NaN, ±inf, huge values, missing fields, a wrong schema
 version, a bad sequence number. Afterwards it queries ``rthm/<rig>/status/*`` and writes the
@@ -23,6 +26,25 @@ import zenoh
 from rthm.transport import messages
 
 INPUT_STREAMS = ("sense", "state", "predicted", "force_ref", "motor_cmd", "latency")
+
+
+SERVICES = ("rig", "sensing", "estimation", "substructure", "actuation", "logger")
+
+
+def wait_until_set_up(session: zenoh.Session, rig: str, deadline: float) -> None:
+    """Until every service's status says ``ready`` (TimeoutError at ``deadline``)."""
+    while time.monotonic() < deadline:
+        ready = set()
+        for reply in session.get(f"rthm/{rig}/status/*", timeout=1.0,
+                                 target=zenoh.QueryTarget.ALL):
+            if reply.ok is not None:
+                body = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
+                if body.get("ready"):
+                    ready.add(body["service"])
+        if ready >= set(SERVICES):
+            return
+        time.sleep(0.1)
+    raise TimeoutError("the services were never all set up")
 
 
 def valid(stream: str) -> dict[str, object]:
@@ -79,7 +101,7 @@ def main() -> int:
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("connect/endpoints", json.dumps([hub]))
     session = None
-    deadline = time.monotonic() + 60.0
+    deadline = time.monotonic() + 90.0
     while session is None:
         try:
             session = zenoh.open(conf)
@@ -89,6 +111,7 @@ def main() -> int:
             time.sleep(0.2)
     sent: dict[str, int] = {}
     with session:
+        wait_until_set_up(session, rig, deadline)
         time.sleep(float(start_delay))
         pubs = {
             s: session.declare_publisher(f"rthm/{rig}/{s}",

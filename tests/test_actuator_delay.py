@@ -9,14 +9,18 @@ true motor angle, from a least-squares sine fit (not the estimator's cross-corre
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import itertools
 import math
+import os
 import time
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
 from scipy import signal
+from test_distributed import QUALITY_PRIORITY
 
 from rthm.blocks.actuator_delay import ActuatorDelayEstimator, ActuatorDelayParams
 from rthm.cases import resolve
@@ -238,6 +242,22 @@ def sine_phase(t: np.ndarray, x: np.ndarray) -> float:
     return math.atan2(b, a)
 
 
+@contextlib.contextmanager
+def realtime(priority: int) -> Iterator[None]:
+    """This thread, and the threads it starts meanwhile (the emulator's), at SCHED_FIFO
+    ``priority`` (nothing if 0): the emulator and the driver keep their real time whatever
+    else runs, as the bench's would."""
+    if not priority:
+        yield
+        return
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    try:
+        yield
+    finally:
+        os.sched_setscheduler(0, policy, param)
+
+
 SYNCHRONOUS = pytest.mark.xfail(
     reason="9600 baud: the line carries one LA + M + POS batch every 40 ms and no POS of its "
     "own, so every read-back falls at one phase of the target's hold and sees the motor at "
@@ -246,6 +266,7 @@ SYNCHRONOUS = pytest.mark.xfail(
 
 
 @pytest.mark.zenoh
+@pytest.mark.xdist_group("emulator")  # one at a time, beside the launches
 @pytest.mark.parametrize(("baud", "dead"), [
     (9600, 0.010), (9600, 0.019), (9600, 0.030), (57600, 0.019), (115200, 0.010),
     (115200, 0.019), (115200, 0.030)])
@@ -267,8 +288,9 @@ def test_on_the_emulated_hardware_the_estimate_is_within_2_ms_of_the_truth(
     T, duration, amplitude = 0.02, 9.0, 0.3
     est = ActuatorDelayEstimator(initial=0.046)
     commands: list[tuple[float, float]] = []
-    with EmulatedRig(config, HardwareConfig(motor_baudrate=baud), seed=4, line_time=True,
-                     attached=False, truth_every=1) as rig:
+    with realtime(QUALITY_PRIORITY), EmulatedRig(
+            config, HardwareConfig(motor_baudrate=baud), seed=4, line_time=True,
+            attached=False, truth_every=1) as rig:
         backend = SerialBackend(rig.hardware, clock=lambda m: m)
         backend.configure()
         try:

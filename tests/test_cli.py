@@ -12,8 +12,8 @@ import pytest
 from scipy import io as sio
 
 from rthm.cases import resolve
-from rthm.cli import main, progress_bar
-from rthm.config import documentation, from_dict
+from rthm.cli import configuration_reference, main, progress_bar
+from rthm.config import from_dict
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -200,7 +200,7 @@ def test_config_show_is_the_resolved_configuration(capsys: pytest.CaptureFixture
 
 def test_configuration_docs_are_in_sync() -> None:
     documented = (ROOT / "docs" / "configuration.md").read_text()
-    assert documented == documentation() + "\n", "run `make docs` to regenerate"
+    assert documented == configuration_reference() + "\n", "run `make docs` to regenerate"
 
 
 def test_sweep_writes_table_and_heat_map(

@@ -36,8 +36,9 @@ import pytest
 
 from rthm.cases import resolve
 from rthm.tools.delayproxy import DelayProxy
+from rthm.transport.bus import read_epoch
 
-pytestmark = [pytest.mark.zenoh, pytest.mark.xdist_group("zenoh")]  # alone, after the rest
+pytestmark = [pytest.mark.zenoh, pytest.mark.alone]
 
 RTHM = [sys.executable, "-m", "rthm.cli"]
 DURATION = 34.0  # s of rig time per run
@@ -141,13 +142,11 @@ class Run:
 
 
 def rig_epoch(out_rig: Path, stop: threading.Event) -> float | None:
-    """The rig clock's epoch, from the service file the rig launcher writes before spawning."""
-    path = out_rig / "services" / "rig.toml"
+    """The rig clock's epoch, as the rig host's launcher gives it to its services."""
     while not stop.wait(0.05):
-        if path.exists():
-            for line in path.read_text().splitlines():
-                if line.startswith("epoch = "):
-                    return float(line.split("=", 1)[1])
+        epoch = read_epoch(out_rig / "services" / "epoch.json", "")
+        if epoch is not None:
+            return epoch
     return None
 
 
@@ -176,9 +175,10 @@ def run_case(tmp: Path, tag: str, delay: float, *, fixed: float | None = None,
                                model_connect=f"tcp/127.0.0.1:{proxy.port}")
         common = ["--case", "hybrid_case1", "--duration", str(duration), "--startup",
                   str(STARTUP), "--no-report", "--set", f"load.t0={STEP_AT!r}"]
-        if fixed is not None:
-            common += ["--set", f"predictor.fixed_latency={fixed!r}"]
-        sets = ["--service-set", "estimation.fixed_horizon=true"] if fixed is not None else []
+        if fixed is not None:  # both hosts: the launcher refuses a host of another config
+            common += ["--set", f"predictor.fixed_latency={fixed!r}",
+                       "--set", "predictor.adaptive=false"]
+        sets: list[str] = []
         if PRIORITY:
             # the rig-side loop at a real-time priority: a stalled host (the logger's fsync,
             # the other tests' leftovers) otherwise jolts the 0.52 Hz mode now and then

@@ -17,7 +17,7 @@ import pytest
 from rthm.tools.delayproxy import DelayProxy, delivery_time, parse_address
 
 # wall-clock timing: run with the other real-time tests, alone after the rest (make test)
-pytestmark = [pytest.mark.zenoh, pytest.mark.xdist_group("zenoh")]
+pytestmark = [pytest.mark.zenoh, pytest.mark.alone]
 
 
 class EchoServer:

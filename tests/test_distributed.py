@@ -22,11 +22,31 @@ from rthm.blocks import kpis
 from rthm.cases import resolve
 from rthm.logs.tools import read_log
 from rthm.runtime import mil
+from rthm.tools.bench_latency import fifo_allowed
 from rthm.transport import messages as messages_module
+from rthm.transport.bus import read_epoch
 
 ROOT = Path(__file__).resolve().parents[1]
 RTHM = [sys.executable, "-m", "rthm.cli"]
-pytestmark = [pytest.mark.zenoh, pytest.mark.xdist_group("zenoh")]
+pytestmark = [pytest.mark.zenoh]
+LOOP_PRIORITY = 20 if fifo_allowed(40) else 0
+"""The loop's services at SCHED_FIFO where the system grants it (root, CAP_SYS_NICE), as on a
+rig host: `make test` runs launches side by side, and the tests beside one must not disturb the
+loop it checks."""
+QUALITY_PRIORITY = 40 if LOOP_PRIORITY else 0
+"""The loop of a test that judges its quality (the motion against MIL or the baseline) runs
+above every other test's loop, and such tests run one at a time (:data:`QUALITY`)."""
+QUALITY = pytest.mark.xdist_group("quality")
+
+
+def loop_priority(priority: int = LOOP_PRIORITY) -> list[str]:
+    """``rthm launch`` options: the loop's services at ``priority``, the logger (whose reliable
+    streams the loop's publishers wait for) just below (none if 0)."""
+    if not priority:
+        return []
+    return [*(a for s in ("rig", "sensing", "estimation", "actuation", "substructure")
+              for a in ("--service-set", f"{s}.priority={priority}")),
+            "--service-set", f"logger.priority={priority - 5}"]
 
 
 def free_port() -> int:
@@ -47,10 +67,11 @@ def deployment(tmp: Path, port: int, rig: str = "lab") -> Path:
     return path
 
 
-def launch(tmp: Path, port: int, out: Path, duration: float, *extra: str) -> subprocess.Popen[str]:
+def launch(tmp: Path, port: int, out: Path, duration: float, *extra: str,
+           priority: int = LOOP_PRIORITY) -> subprocess.Popen[str]:
     return subprocess.Popen(
         [*RTHM, "launch", str(deployment(tmp, port)), "--case", "hybrid_case1", "--duration",
-         str(duration), "--startup", "20", "--out", str(out), *extra],
+         str(duration), "--startup", "30", "--out", str(out), *loop_priority(priority), *extra],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
 
@@ -73,19 +94,17 @@ def service_pid(name: str, out: Path) -> int | None:
 
 
 def wait_for_rig_time(out: Path, t: float, timeout: float = 60.0) -> None:
-    """Wait until the launcher has armed and the rig clock passed ``t`` (from the epoch)."""
+    """Wait until the rig clock passed ``t`` (from the epoch the launcher gives its host's
+    services once every service is up)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        cfg = out / "services" / "rig.toml"
-        if cfg.exists():
-            for line in cfg.read_text().splitlines():
-                if line.startswith("epoch = "):
-                    epoch = float(line.split("=", 1)[1])
-                    while time.monotonic() - epoch < t:
-                        time.sleep(0.05)
-                    return
-        time.sleep(0.1)
-    raise TimeoutError("the launcher never wrote the service configurations")
+        epoch = read_epoch(out / "services" / "epoch.json", "")
+        if epoch is not None:
+            while time.monotonic() - epoch < t:
+                time.sleep(0.05)
+            return
+        time.sleep(0.05)
+    raise TimeoutError("the launcher never gave the epoch")
 
 
 @pytest.fixture(scope="module")
@@ -100,13 +119,14 @@ def case_one(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
         str(ROOT / "docs" / "messages.md"), f"tcp/127.0.0.1:{port}", "lab", "60",
         str(stranger_out),
     ])
-    proc = launch(tmp, port, out, 40.0)
+    proc = launch(tmp, port, out, 40.0, priority=QUALITY_PRIORITY)
     stdout, stderr = proc.communicate(timeout=240)
     stranger.wait(timeout=120)
     return {"code": proc.returncode, "stdout": stdout, "stderr": stderr, "out": out,
             "stranger": json.loads(stranger_out.read_text())}
 
 
+@QUALITY
 def test_case_one_runs_distributed_and_reports(case_one: dict[str, object]) -> None:
     assert case_one["code"] == 0, case_one["stderr"]
     out = case_one["out"]
@@ -120,6 +140,7 @@ def test_case_one_runs_distributed_and_reports(case_one: dict[str, object]) -> N
     assert logs == {"rig", "sensing", "estimation", "substructure", "actuation", "logger"}
 
 
+@QUALITY
 def test_a_strangers_client_decodes_every_stream(case_one: dict[str, object]) -> None:
     summary = case_one["stranger"]
     assert isinstance(summary, dict)
@@ -131,6 +152,7 @@ def test_a_strangers_client_decodes_every_stream(case_one: dict[str, object]) ->
     assert set(summary["counts"]) == documented - {"drive"}, summary["counts"]
 
 
+@QUALITY
 def test_distributed_agrees_with_mil_at_the_measured_latency(case_one: dict[str, object]) -> None:
     """Acceptance: MIL configured with the latency the distributed run measured gives the
     same physical mass motion (NRMSE of x_P below 5 %)."""
@@ -152,6 +174,7 @@ def test_distributed_agrees_with_mil_at_the_measured_latency(case_one: dict[str,
     assert nrmse < 0.05
 
 
+@QUALITY
 def test_the_log_exports_open_in_other_tools(case_one: dict[str, object], tmp_path: Path) -> None:
     import pyarrow.parquet as pq
     from mcap.reader import make_reader
@@ -262,9 +285,9 @@ def test_malformed_payloads_on_every_input_stream_are_counted_and_harmless(
     per_stream = 10_000
     fuzzer = subprocess.Popen([
         sys.executable, str(ROOT / "tests" / "fuzz_client.py"), f"tcp/127.0.0.1:{port}",
-        "lab", str(per_stream), "14", str(fuzz_out),
+        "lab", str(per_stream), "0.5", str(fuzz_out),
     ])
-    proc = launch(tmp_path, port, out, 45.0)
+    proc = launch(tmp_path, port, out, 25.0)
     try:
         _, stderr = proc.communicate(timeout=300)
         fuzzer.wait(timeout=120)

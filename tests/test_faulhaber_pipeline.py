@@ -434,7 +434,7 @@ def test_disable_during_a_batch_sends_di_first(emulator: FaulhaberEmulator,
 
 # -- line time in wall-clock time -------------------------------------------------------------
 @pytest.mark.zenoh
-@pytest.mark.xdist_group("zenoh")
+@pytest.mark.alone
 def test_emulator_answers_a_batch_after_its_line_time(motor: TimedMotor) -> None:
     c = char(9600)
     with _emulator(motor, baudrate=9600) as emu, \
@@ -470,7 +470,7 @@ def _batches(drive: FaulhaberMCBL, motor: TimedMotor, count: int) -> list[tuple[
 
 
 @pytest.mark.zenoh
-@pytest.mark.xdist_group("zenoh")
+@pytest.mark.alone
 def test_driver_batch_at_9600_takes_its_line_time(motor: TimedMotor) -> None:
     c = char(9600)
     modelled = line_time(*BATCH, 9600)
@@ -486,7 +486,7 @@ def test_driver_batch_at_9600_takes_its_line_time(motor: TimedMotor) -> None:
 
 
 @pytest.mark.zenoh
-@pytest.mark.xdist_group("zenoh")
+@pytest.mark.alone
 def test_baud_change_shortens_the_batch(motor: TimedMotor) -> None:
     with _emulator(motor, baudrate=9600) as emu, \
             FaulhaberMCBL(emu.path, timeout=TIMEOUT) as drive:

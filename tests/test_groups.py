@@ -59,7 +59,7 @@ def test_a_plus_joins_services_into_one_process(tmp_path: Path) -> None:
      "unknown service 'estimaton'"),
     ('["rig", "sensing+estimation", "estimation+actuation", "substructure", "logger"]',
      "service 'estimation' must run on exactly one host"),
-    ('"rig"', "must be a list of service names"),
+    ('"rig"', "hosts.local.services must be a list of non-empty strings"),
 ])
 def test_bad_groups_are_named(tmp_path: Path, services: str, error: str) -> None:
     path = write(tmp_path, HEAD + f"[hosts.local]\nservices = {services}\n")
@@ -95,8 +95,8 @@ def test_settings_tables_reach_the_services_under_the_command_line(tmp_path: Pat
 
 @pytest.mark.parametrize("table, error", [
     ("[settings.actuaton]\nstaleness = 0.3\n", r"\[settings.actuaton\]: unknown service"),
-    ("[settings.actuation]\npriority = 120\n", "priority must be an integer 0-99"),
-    ("[settings.actuation]\nstaleness = \"soon\"\n", "staleness must be float"),
+    ("[settings.actuation]\npriority = 120\n", "service.priority must be <= 99"),
+    ("[settings.actuation]\nstaleness = \"soon\"\n", "service.staleness must be a number"),
     ("[settings.sensing]\nprioritty = 5\n", "unknown key service.prioritty"),
     ("[settings.sensing]\nepoch = 5.0\n", "sensing.epoch is set by the launcher"),
 ])
@@ -571,11 +571,13 @@ def test_members_of_one_process_must_share_rig_and_zenoh() -> None:
 
 # -- the whole loop --------------------------------------------------------------------------
 @pytest.mark.zenoh
-@pytest.mark.xdist_group("zenoh")
+@pytest.mark.xdist_group("quality")  # test_distributed.QUALITY: it judges the loop's quality
 def test_case_one_runs_with_the_rig_side_loop_in_one_process(tmp_path: Path) -> None:
     """deploy/local-rigside.toml's layout, 20 s of Case I: the launcher ends 0, the run agrees
     with the baseline as the per-process layout does, and the sample → command delay is
     shorter than one period."""
+    from test_distributed import QUALITY_PRIORITY, loop_priority
+
     port = free_port()
     text = (ROOT / "deploy" / "local-rigside.toml").read_text()
     dep = tmp_path / "rigside.toml"
@@ -584,7 +586,8 @@ def test_case_one_runs_with_the_rig_side_loop_in_one_process(tmp_path: Path) -> 
     out = tmp_path / "run"
     done = subprocess.run(
         [sys.executable, "-m", "rthm.cli", "launch", str(dep), "--case", "hybrid_case1",
-         "--duration", "20", "--startup", "12", "--no-report", "--out", str(out)],
+         "--duration", "20", "--startup", "30", "--no-report", "--out", str(out),
+         *loop_priority(QUALITY_PRIORITY)],
         capture_output=True, text=True, timeout=150)
     assert done.returncode == 0, done.stderr[-3000:]
     assert (out / "logs" / "sensing+estimation+actuation.log").exists()

@@ -40,12 +40,14 @@ ROOT = Path(__file__).resolve().parents[1]
     ({"motor_baudrate": 1234}, "hardware.motor_baudrate must be one of"),
     ({"motor_run_baudrate": 9601}, "hardware.motor_run_baudrate must be one of"),
     ({"angle_min": 1.0, "angle_max": -1.0}, "hardware.angle_min must be < hardware.angle_max"),
-    ({"angle_max": math.inf}, "hardware.angle_max must be a finite number"),
+    ({"angle_max": math.inf}, "hardware.angle_max must be finite"),
     ({"motor_timeout": 0.0}, "hardware.motor_timeout must be > 0"),
     ({"calibration": "nowhere.toml"}, "hardware.calibration: no such file"),
     ({"backend": True}, "hardware.backend must be a string"),
     ({"motor_timeout": 1e6}, "hardware.motor_timeout must be <= 2 s"),
-    ({"angle_max": 1e5}, "must be within ±100 rad"),
+    ({"angle_max": 1e5}, "hardware.angle_max must be <= 100 rad"),
+    ({"node": 256}, "hardware.node must be <= 255"),
+    ({"motr_port": "/dev/x"}, "unknown key hardware.motr_port (did you mean 'motor_port'?)"),
 ])
 def test_bad_hardware_values_are_one_line_errors(table: dict[str, object], message: str,
                                                  tmp_path: Path) -> None:
@@ -213,9 +215,33 @@ def test_each_hardware_fault_is_an_error_state_naming_it(emulated: EmulatedRig, 
 
 def test_fault_schedule_parsing() -> None:
     assert Fault.parse("motor-silent@3.5") == Fault("motor-silent", 3.5)
-    for bad in ("motor-silent", "melt@1", "sensor-stall@-1", "sensor-stall@soon"):
+    assert Fault.parse("motor-silent@+3.5") == Fault("motor-silent", 3.5, after_enable=True)
+    for bad in ("motor-silent", "melt@1", "sensor-stall@-1", "sensor-stall@soon",
+                "sensor-stall@+-1", "sensor-stall@+", "sensor-stall@+inf"):
         with pytest.raises(ValueError, match="--fault"):
             Fault.parse(bad)
+
+
+def test_a_fault_counted_from_the_enable_waits_for_it() -> None:
+    """``KIND@+S``: S seconds after the drive's first enable, however late that comes; one
+    at an emulator time is not held up by it."""
+    faults = (Fault("sensor-corrupt", 0.3, after_enable=True), Fault("sensor-stall", 0.2))
+    with EmulatedRig(Config(), HardwareConfig(motor_baudrate=115200), faults=faults,
+                     burst=0.05) as rig:
+        backend = _serial(rig)
+        try:
+            time.sleep(0.8)
+            assert [kind for _, kind in rig.applied] == ["sensor-stall"]  # no enable yet
+            assert math.isnan(rig.enabled_at)
+            backend.activate()
+            deadline = time.monotonic() + 3.0
+            while len(rig.applied) < 2 and time.monotonic() < deadline:
+                time.sleep(0.01)
+        finally:
+            backend.close()
+    assert [kind for _, kind in rig.applied] == ["sensor-stall", "sensor-corrupt"]
+    at, _ = rig.applied[1]  # recorded when the burst ended
+    assert rig.enabled_at > 0.8 and 0.35 <= at - rig.enabled_at < 0.5
 
 
 def test_the_cause_a_dying_service_names_is_its_error_not_a_later_warning() -> None:

@@ -9,6 +9,7 @@ tests run real processes on wall-clock time and assert outcomes, not timing figu
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -16,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_distributed import LOOP_PRIORITY, QUALITY_PRIORITY, loop_priority
 
 from rthm.blocks import kpis
 from rthm.cases import resolve
@@ -24,8 +26,11 @@ from rthm.runtime import mil
 
 ROOT = Path(__file__).resolve().parents[1]
 RTHM = [sys.executable, "-m", "rthm.cli"]
-pytestmark = [pytest.mark.zenoh, pytest.mark.xdist_group("zenoh")]
-STARTUP = 15.0
+# one at a time (a launch on emulated hardware ticks at 1 kHz on both sides of the serial
+# lines: two at once would share the two cores with each other), beside the other launches;
+# the one that judges the loop's quality runs it at QUALITY_PRIORITY
+pytestmark = [pytest.mark.zenoh, pytest.mark.xdist_group("hil")]
+STARTUP = 30.0  # s: the longest wait; the test starts 3 s after the services are up
 
 
 def free_port() -> int:
@@ -53,13 +58,18 @@ def deployment(tmp: Path, port: int) -> Path:
     return path
 
 
-def emulate(tmp: Path, *extra: str) -> subprocess.Popen[str]:
+def emulate(tmp: Path, *extra: str, priority: int = LOOP_PRIORITY) -> subprocess.Popen[str]:
     """``rthm emulate rig`` at 9600 baud (the driver switches it to 115200), links in tmp."""
     proc = subprocess.Popen(
         [*RTHM, "emulate", "rig", "hybrid_case1", "--baud", "9600",
          "--motor-link", str(tmp / "motor"), "--sensor-link", str(tmp / "sensor"),
          "--truth", str(tmp / "truth.csv"), *extra],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        # the bench's stand-in keeps its real time whatever else runs, above the loop's
+        # services (at ``priority``)
+        preexec_fn=(lambda: os.sched_setscheduler(0, os.SCHED_FIFO,
+                                                  os.sched_param(priority + 5)))
+        if priority else None)
     assert proc.stdout is not None
     first = proc.stdout.readline()  # "[hardware]" once both links exist
     assert first.strip() == "[hardware]", proc.stderr.read() if proc.stderr else first
@@ -73,19 +83,21 @@ def stop(proc: subprocess.Popen[str]) -> str:
     return err
 
 
-def launch(tmp: Path, out: Path, duration: float) -> subprocess.CompletedProcess[str]:
+def launch(tmp: Path, out: Path, duration: float,
+           priority: int = LOOP_PRIORITY) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [*RTHM, "launch", str(deployment(tmp, free_port())), "--case", "hybrid_case1",
-         "--duration", str(duration), "--startup", str(STARTUP), "--out", str(out)],
+         "--duration", str(duration), "--startup", str(STARTUP), "--out", str(out),
+         *loop_priority(priority)],
         capture_output=True, text=True, timeout=240)
 
 
 @pytest.fixture(scope="module")
 def hil_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
     tmp = tmp_path_factory.mktemp("hil")
-    emulator = emulate(tmp)
+    emulator = emulate(tmp, priority=QUALITY_PRIORITY)
     try:
-        run = launch(tmp, tmp / "run", 40.0)
+        run = launch(tmp, tmp / "run", 40.0, QUALITY_PRIORITY)
     finally:
         emulator_err = stop(emulator)
     return {"run": run, "out": tmp / "run", "tmp": tmp, "emulator": emulator_err}
@@ -160,8 +172,8 @@ def test_hil_agrees_with_mil_at_the_measured_delays(hil_run: dict[str, object]) 
 
 def fault_run(tmp: Path, fault: str, at_rig_time: float = 5.0) -> dict[str, object]:
     """A Case I launch on emulated hardware with ``fault`` injected about ``at_rig_time``
-    seconds into the test (the emulator and the launcher start together)."""
-    emulator = emulate(tmp, "--fault", f"{fault}@{STARTUP + at_rig_time:g}", "--burst", "2")
+    seconds into the test (the drive is enabled at the arm, rig time -1 s)."""
+    emulator = emulate(tmp, "--fault", f"{fault}@+{at_rig_time + 1.0:g}", "--burst", "2")
     try:
         run = launch(tmp, tmp / "run", 20.0)
     finally:

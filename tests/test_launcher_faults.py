@@ -13,13 +13,13 @@ import time
 from pathlib import Path
 
 import pytest
-from test_distributed import free_port, service_pid, wait_for_rig_time
+from test_distributed import free_port, loop_priority, service_pid, wait_for_rig_time
 
 from rthm.transport.bus import SHUTDOWN_MARGIN, ServiceSettings
 
 RTHM = [sys.executable, "-m", "rthm.cli"]
 SERVICES = ("rig", "sensing", "estimation", "substructure", "actuation", "logger")
-pytestmark = [pytest.mark.zenoh, pytest.mark.xdist_group("zenoh")]
+pytestmark = pytest.mark.zenoh
 
 
 def deployment(tmp: Path, port: int) -> Path:
@@ -35,7 +35,7 @@ def deployment(tmp: Path, port: int) -> Path:
 def launch(dep: Path, out: Path, duration: float) -> subprocess.Popen[str]:
     return subprocess.Popen(
         [*RTHM, "launch", str(dep), "--case", "hybrid_case1", "--duration", str(duration),
-         "--startup", "12", "--out", str(out)],
+         "--startup", "30", "--out", str(out), *loop_priority()],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -159,7 +159,7 @@ def test_the_other_hosts_launcher_ends_its_services_when_the_orchestrator_goes(
         '[hosts.rig]\nservices = ["rig", "sensing", "estimation", "actuation", "logger"]\n'
         '[hosts.model]\nservices = ["substructure"]\n')
     common = [*RTHM, "launch", str(dep), "--case", "hybrid_case1", "--duration", "60",
-              "--startup", "12"]
+              "--startup", "30", *loop_priority()]
     rig_out, model_out = tmp_path / "rig", tmp_path / "model"
     rig = subprocess.Popen([*common, "--host", "rig", "--out", str(rig_out)],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -126,3 +126,29 @@ def test_a_late_first_message_does_not_starve_a_stream_without_the_rig_clock() -
     gaps = inbox.counters()["gaps"]
     inbox.put(msgpack.packb({**base, "seq": 2**63, "t": 7.0}))
     assert inbox.counters()["gaps"] == gaps + 1  # a forged seq jump counts once
+
+
+def test_runtime_dataclasses_map_to_and_from_their_streams_by_field_name() -> None:
+    """The estimation's Measurement comes from ``state`` and its Estimate goes out as
+    ``predicted`` (and back into the actuation's supervisor) by the stream table's field
+    names: a field renamed on one side only fails here, not in a running loop."""
+    import dataclasses
+
+    from rthm.runtime.loop import Estimate, Measurement
+
+    assert {f.name for f in dataclasses.fields(Measurement)} <= \
+        {"t", *(f.name for f in messages.STREAMS["state"].fields)}
+    assert {f.name for f in dataclasses.fields(Estimate)} == \
+        {"t", *(f.name for f in messages.STREAMS["predicted"].fields)}
+    est = Estimate(t=1.25, theta_w=0.1, theta_w_pred=0.2, x_P_hat=0.01, x_pred=0.02,
+                   force_hat=5.0, force_meas=5.5, theta_M=0.3, horizon=0.046,
+                   horizon_sub=0.066)
+    msg = messages.message("predicted", seq=3, t=est.t, **messages.values_of("predicted", est))
+    assert messages.as_dataclass(Estimate, messages.decode("predicted", messages.pack(msg))) \
+        == est
+    state = messages.message("state", seq=0, t=2.0, theta_e=0.5, x_us=0.1, force_meas=4.0,
+                             theta_M=0.6, period=0.02)
+    assert messages.as_dataclass(Measurement, state) == Measurement(
+        t=2.0, theta_e=0.5, x_us=0.1, force_meas=4.0, theta_M=0.6)
+    with pytest.raises(KeyError, match="theta_e"):
+        messages.as_dataclass(Measurement, {"t": 0.0})

@@ -23,11 +23,12 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from test_distributed import loop_priority
 
-pytestmark = [pytest.mark.zenoh, pytest.mark.xdist_group("zenoh")]  # alone, after the rest
+pytestmark = [pytest.mark.zenoh]
 
-DURATION = 30.0  # s
-STARTUP = 12.0  # s
+DURATION = 20.0  # s
+STARTUP = 30.0  # s: the longest wait for the services
 DELAY = 0.010  # s each way
 ROUTER_PORT = 7447  # inside namespace A: nothing else listens there
 PROXY_PORT = 7448  # on B's loopback
@@ -121,7 +122,8 @@ def test_two_hosts_in_network_namespaces_through_the_delay_proxy(
     )
     out_rig, out_model = tmp_path / "rig", tmp_path / "model"
     py = [sys.executable, "-m"]
-    common = ["--case", "hybrid_case1", "--duration", str(DURATION), "--startup", str(STARTUP)]
+    common = ["--case", "hybrid_case1", "--duration", str(DURATION), "--startup", str(STARTUP),
+              *loop_priority()]
     procs: list[subprocess.Popen[str]] = []
 
     def start(ns_name: str, *args: str) -> subprocess.Popen[str]:

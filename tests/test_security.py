@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from test_distributed import free_port, wait_for_rig_time
+from test_distributed import free_port, loop_priority, wait_for_rig_time
 from test_groups import FakeSession
 
 from rthm.cases import resolve
@@ -169,7 +169,7 @@ def attacked_run(tmp: Path, *, secure: bool) -> tuple[subprocess.CompletedProces
                      str(tmp / "other" / "actuation.pem"), str(tmp / "other" / "actuation.key")]
     out = tmp / "run"
     proc = subprocess.Popen([*RTHM, "launch", str(dep), "--case", "hybrid_case1", "--duration",
-                             "12", "--startup", "12", "--out", str(out)],
+                             "12", "--startup", "30", "--out", str(out), *loop_priority()],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         wait_for_rig_time(out, 2.0)
@@ -188,7 +188,6 @@ def logged(out: Path) -> dict[str, dict[str, np.ndarray]]:
 
 
 @pytest.mark.zenoh
-@pytest.mark.xdist_group("zenoh")
 def test_without_security_a_foreign_client_reads_and_drives_everything(tmp_path: Path) -> None:
     """The control experiment: on plain TCP the same attacks succeed (so the secure test
     below cannot pass vacuously)."""
@@ -209,7 +208,6 @@ def test_without_security_a_foreign_client_reads_and_drives_everything(tmp_path:
 
 
 @pytest.mark.zenoh
-@pytest.mark.xdist_group("zenoh")
 def test_with_security_every_attack_is_refused_and_the_run_is_unaffected(
         tmp_path: Path) -> None:
     done, report, out = attacked_run(tmp_path, secure=True)

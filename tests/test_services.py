@@ -14,7 +14,7 @@ import pytest
 from rthm.cases import resolve
 from rthm.config import to_toml
 
-pytestmark = [pytest.mark.zenoh, pytest.mark.xdist_group("zenoh")]
+pytestmark = pytest.mark.zenoh
 
 
 def free_port() -> int:
@@ -66,7 +66,7 @@ def test_a_bad_service_config_is_one_line_and_nonzero(tmp_path: Path) -> None:
     done = run_service("actuation", path)
     assert done.returncode == 2
     lines = done.stderr.strip().splitlines()
-    assert len(lines) == 1 and "service.staleness must be in (0, 10] s" in lines[0]
+    assert len(lines) == 1 and "service.staleness must be > 0 s (got -1.0)" in lines[0]
 
 
 def test_an_unknown_key_in_a_service_config_is_named(tmp_path: Path) -> None:

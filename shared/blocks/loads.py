@@ -16,7 +16,6 @@ from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy import integrate
 
 __all__ = ["ChirpMethod", "chirp", "jonswap_series", "jonswap_spectrum", "sine", "step"]
 
@@ -206,6 +205,8 @@ def _jonswap_shape(x: NDArray[np.float64], gamma: float) -> NDArray[np.float64]:
 @lru_cache(maxsize=64)
 def _jonswap_norm(gamma: float) -> float:
     """∫₀^∞ of the shape in x; 1/16 for γ = 1 (Pierson–Moskowitz), ≈ (1/16)/(1 − 0.287 ln γ)."""
+
+    from scipy import integrate  # here: every service imports this module, few need quad
 
     def shape(x: float) -> float:
         return float(_jonswap_shape(np.array([x]), gamma)[0])

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from rthm.config import ConfigError, load_toml
+from rthm.config import ConfigError, load_toml, param, reference_table, section_from_dict
 from rthm.rig.hardware import (
     VIRTUAL,
     HardwareConfig,
@@ -105,61 +105,104 @@ def _is_endpoint(value: Any) -> bool:
     return m is not None and int(m.group(3)) <= 65535
 
 
+@dataclass(frozen=True)
+class DeploymentTable:
+    """The `[deployment]` table of a deployment file."""
+
+    rig: str = param("lab", "-", "the rig's name: key expressions are `rthm/<rig>/...` "
+                     "(letters, digits, _ and -)")
+    orchestrator: str = param("", "-", "the host whose launcher arms, starts and stops the "
+                              "test; empty: the first `[hosts.NAME]`")
+
+
+@dataclass(frozen=True)
+class TopologyTable:
+    """The `[zenoh]` table of a deployment file: the Zenoh topology (DESIGN §5)."""
+
+    mode: str = param("peer", "-", "the services' mode: peer (sessions on explicit endpoints) "
+                      "or client (of the orchestrator's router)", choices=("peer", "client"))
+    hub: str = param("tcp/127.0.0.1:7447", "-", "the endpoint the orchestrator's launcher "
+                     "listens on, which every other session connects to (`tls/...` with "
+                     "`[security]`)")
+    router: bool = param(False, "-", "true: the orchestrator's launcher session is a Zenoh "
+                         "router (the services its clients)")
+    lease: float = param(1.0, "s", "how long a hung session stays alive to the others",
+                         lo=0.01, hi=60.0)
+
+
+@dataclass(frozen=True)
+class HostTable:
+    """A `[hosts.NAME]` table of a deployment file: one host and what runs there."""
+
+    services: tuple[str, ...] = param((), "-", "the services this host runs; several joined "
+                                      "by + share one process "
+                                      "(`\"sensing+estimation+actuation\"`)")
+    listen: str = param("tcp/127.0.0.1:0", "-", "where this host's services listen (peer "
+                        "mode)")
+    connect: str = param("", "-", "the endpoint this host's services and launcher connect to "
+                         "instead of the hub (a delay proxy in front of it); empty: the hub")
+
+
+@dataclass(frozen=True)
+class SecurityTable:
+    """The `[security]` table of a deployment file (docs/deploy.md §6): mutual TLS on every
+    link and the router's access policy."""
+
+    certs: str = param("", "-", "the folder `rthm certs` wrote (relative to the deployment "
+                       "file); required in the table")
+    acl: bool = param(True, "-", "the router enforces the access policy generated from the "
+                      "deployment")
+
+
+TABLES = {"deployment": DeploymentTable, "zenoh": TopologyTable, "security": SecurityTable}
+"""The deployment file's single tables; besides them `[hosts.NAME]`, `[settings.SERVICE]` and
+`[hardware]`."""
+
+_NAME = re.compile(r"[A-Za-z0-9_-]+")
+
+
+def deployment_documentation() -> list[str]:
+    """The reference of a deployment file's tables (docs/configuration.md)."""
+    return [*reference_table("deployment", DeploymentTable, "[deployment] (a deployment file)"),
+            *reference_table("zenoh", TopologyTable, "[zenoh] (a deployment file)"),
+            *reference_table("hosts.NAME", HostTable, "[hosts.NAME] (a deployment file)"),
+            *reference_table("security", SecurityTable, "[security] (a deployment file)")]
+
+
 def load_deployment(path: Path, hardware: dict[str, Any] | None = None) -> Deployment:
     """A deployment file, checked whole; ``hardware`` overrides keys of its ``[hardware]``
     table (``rthm launch --set-hardware``)."""
     data = load_toml(path, missing="no such deployment file", kind="deployment file")
-    known = {"deployment": {"rig", "orchestrator"},
-             "zenoh": {"mode", "hub", "router", "lease"}}
     for top in data:
-        if top not in (*known, "hosts", "settings", "hardware", "security"):
+        if top not in (*TABLES, "hosts", "settings", "hardware"):
             raise ConfigError(f"{path}: unknown table [{top}] (known: deployment, zenoh, "
                               "hosts, settings, hardware, security)")
-    for top, keys in known.items():
-        if not isinstance(data.get(top, {}), dict):
-            raise ConfigError(f"{path}: [{top}] must be a table")
-        for key in data.get(top, {}):
-            if key not in keys:
-                raise ConfigError(f"{path}: unknown key {top}.{key} (known: "
-                                  f"{', '.join(sorted(keys))})")
-    dep = data.get("deployment", {})
-    z = data.get("zenoh", {})
-    rig = dep.get("rig", "lab")
-    if not isinstance(rig, str) or not re.fullmatch(r"[A-Za-z0-9_-]+", rig):
+    dep = section_from_dict("deployment", DeploymentTable, data.get("deployment", {}))
+    z = section_from_dict("zenoh", TopologyTable, data.get("zenoh", {}))
+    if not _NAME.fullmatch(dep.rig):
         raise ConfigError(f"deployment.rig must be a plain name (letters, digits, _ and -; it "
-                          f"is part of every key expression) (got {rig!r})")
+                          f"is part of every key expression) (got {dep.rig!r})")
     if not isinstance(data.get("hosts", {}), dict):
         raise ConfigError(f"{path}: hosts must be tables [hosts.NAME]")
     hosts: dict[str, Host] = {}
-    for name, h in data.get("hosts", {}).items():
-        if not isinstance(h, dict):
-            raise ConfigError(f"{path}: hosts.{name} must be a table")
-        if not re.fullmatch(r"[A-Za-z0-9_-]+", name):
+    for name, table in data.get("hosts", {}).items():
+        if not _NAME.fullmatch(name):
             raise ConfigError(f"{path}: host name {name!r} must be a plain name")
-        for key in h:
-            if key not in ("services", "listen", "connect"):
-                raise ConfigError(f"{path}: unknown key hosts.{name}.{key} (known: services, "
-                                  "listen, connect)")
-        listen = h.get("listen", "tcp/127.0.0.1:0")
-        if not _is_endpoint(listen):
+        h = section_from_dict(f"hosts.{name}", HostTable, table)
+        if not _is_endpoint(h.listen):
             raise ConfigError(f"hosts.{name}.listen must be an endpoint string such as "
-                              f"\"tcp/127.0.0.1:0\" (got {listen!r})")
-        entries = h.get("services", ())
-        if not isinstance(entries, list | tuple) or not all(isinstance(e, str) for e in entries):
-            raise ConfigError(f"hosts.{name}.services must be a list of service names "
-                              f"(got {entries!r})")
-        processes = tuple(tuple(entry.split("+")) for entry in entries)
+                              f"\"tcp/127.0.0.1:0\" (got {h.listen!r})")
+        processes = tuple(tuple(entry.split("+")) for entry in h.services)
         services = tuple(s for group in processes for s in group)
         for s in services:
             if s not in SERVICE_NAMES:
                 raise ConfigError(f"hosts.{name}.services: unknown service {s!r} "
                                   f"(known: {', '.join(SERVICE_NAMES)}; join several into "
                                   f"one process with +)")
-        connect = h.get("connect")
-        if connect is not None and not _is_endpoint(connect):
+        if h.connect and not _is_endpoint(h.connect):
             raise ConfigError(f"hosts.{name}.connect must be an endpoint string such as "
-                              f"\"tcp/127.0.0.1:7448\" (got {connect!r})")
-        hosts[name] = Host(name, services, listen, connect, processes)
+                              f"\"tcp/127.0.0.1:7448\" (got {h.connect!r})")
+        hosts[name] = Host(name, services, h.listen, h.connect or None, processes)
     if not hosts:
         raise ConfigError(f"{path}: no [hosts.NAME] table")
     everything = [s for h in hosts.values() for s in h.services]
@@ -170,12 +213,9 @@ def load_deployment(path: Path, hardware: dict[str, Any] | None = None) -> Deplo
         if everything.count(s) > 1:
             raise ConfigError(f"{path}: service {s!r} may run on one host at most "
                               f"(found {everything.count(s)})")
-    orchestrator = dep.get("orchestrator", next(iter(hosts)))
-    if not isinstance(orchestrator, str) or orchestrator not in hosts:
+    orchestrator = dep.orchestrator or next(iter(hosts))
+    if orchestrator not in hosts:
         raise ConfigError(f"deployment.orchestrator {orchestrator!r} is not a host")
-    mode = z.get("mode", "peer")
-    if mode not in ("peer", "client"):
-        raise ConfigError(f"zenoh.mode must be peer or client (got {mode!r})")
     settings = data.get("settings", {})
     if not isinstance(settings, dict):
         raise ConfigError(f"{path}: settings must be tables [settings.SERVICE]")
@@ -193,25 +233,16 @@ def load_deployment(path: Path, hardware: dict[str, Any] | None = None) -> Deplo
         hardware_config = hardware_from_dict(table, base=path.parent)
         if hardware_config.backend == "serial":
             require_ports(hardware_config)
-    hub = z.get("hub", "tcp/127.0.0.1:7447")
-    router = z.get("router", False)
-    if not isinstance(router, bool):
-        raise ConfigError(f"zenoh.router must be true or false (got {router!r})")
-    security = data.get("security")
     certs, acl = None, True
-    if security is not None:
-        if not isinstance(security, dict) or set(security) - {"certs", "acl"}:
-            raise ConfigError(f"{path}: [security] takes certs = \"FOLDER\" and acl = true/false "
-                              f"(got {security!r})")
-        folder, acl = security.get("certs"), security.get("acl", True)
-        if not isinstance(folder, str) or not folder:
+    if "security" in data:
+        sec = section_from_dict("security", SecurityTable, data["security"])
+        if not sec.certs:
             raise ConfigError("security.certs must be the folder `rthm certs` wrote")
-        if not isinstance(acl, bool):
-            raise ConfigError(f"security.acl must be true or false (got {acl!r})")
-        certs = (path.parent / folder).resolve()
-        if not (isinstance(hub, str) and hub.startswith("tls/")):
-            raise ConfigError(f"with [security], zenoh.hub must be a tls/ endpoint (got {hub!r})")
-        if not router or mode != "client":
+        certs, acl = (path.parent / sec.certs).resolve(), sec.acl
+        if not z.hub.startswith("tls/"):
+            raise ConfigError(f"with [security], zenoh.hub must be a tls/ endpoint (got "
+                              f"{z.hub!r})")
+        if not z.router or z.mode != "client":
             raise ConfigError("with [security], the orchestrator's launcher must be the router "
                               "(zenoh.router = true) and the services its clients (zenoh.mode = "
                               "\"client\"): the router is where the access policy is enforced")
@@ -219,22 +250,17 @@ def load_deployment(path: Path, hardware: dict[str, Any] | None = None) -> Deplo
             if host.connect is not None and not host.connect.startswith("tls/"):
                 raise ConfigError(f"with [security], hosts.{name}.connect must be a tls/ "
                                   f"endpoint (got {host.connect!r})")
-    lease = z.get("lease", 1.0)
-    if isinstance(lease, bool) or not isinstance(lease, int | float) or not 0.01 <= lease <= 60:
-        raise ConfigError(f"zenoh.lease must be a number of seconds in [0.01, 60] (got "
-                          f"{lease!r})")
-    if not _is_endpoint(hub):
+    if not _is_endpoint(z.hub):
         raise ConfigError(f"zenoh.hub must be an endpoint such as \"tcp/127.0.0.1:7447\" "
-                          f"(got {hub!r})")
+                          f"(got {z.hub!r})")
     return Deployment(
-        rig=rig, orchestrator=orchestrator, mode=mode,
-        hub=hub, router=router, hosts=hosts, lease=float(lease),
-        settings={k: dict(v) for k, v in settings.items()}, hardware=hardware_config,
-        certs=certs, acl=acl,
+        rig=dep.rig, orchestrator=orchestrator, mode=z.mode, hub=z.hub, router=z.router,
+        hosts=hosts, lease=z.lease, settings={k: dict(v) for k, v in settings.items()},
+        hardware=hardware_config, certs=certs, acl=acl,
     )
 
 
-LAUNCHER_KEYS = ("rig", "epoch", "out", "run")
+LAUNCHER_KEYS = ("rig", "epoch", "epoch_file", "out", "run")
 """Service settings the launcher sets itself (from the deployment and its clock)."""
 
 

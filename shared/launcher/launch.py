@@ -2,12 +2,14 @@
 
 The deployment is :mod:`rthm.launcher.deployment`'s, the collection of the log into a result
 :mod:`rthm.launcher.collect`'s.
-The orchestrating launcher picks the rig clock's epoch, waits until every service of the
-deployment (on any host) has declared its liveliness token, arms, starts at rig time 0, stops
-after the case's duration, and builds the same outputs as ``rthm run`` from the logger's MCAP
-file. A launcher on another host (``--host NAME``) starts its services and ends them when the
-orchestrator stops the test. If a service dies or never appears, everything is stopped and the
-launcher exits non-zero naming it.
+The orchestrating launcher waits until every service of the deployment (on any host) has
+declared its liveliness token and runs its configuration, then picks the rig clock's epoch
+(:data:`PREROLL` ahead) and gives it to its host's services, which only then set up; it arms
+once all are set up, starts at rig time 0, stops after the case's duration, and builds the
+same outputs as ``rthm run`` from the logger's MCAP file. A launcher on another host
+(``--host NAME``) starts its services and ends them when the orchestrator stops the test. If
+a service dies or never appears, everything is stopped and the launcher exits non-zero
+naming it.
 """
 
 from __future__ import annotations
@@ -47,19 +49,25 @@ from rthm.transport.bus import (
     SHUTDOWN_MARGIN,
     ServiceSettings,
     ZenohSettings,
+    write_epoch,
 )
 from rthm.transport.roles import SAFETY_ORDER
 from rthm.transport.security import access_policy, check_folder
 
 CONFIG_WAIT = 5.0  # s a service may take to answer its configuration query, token seen
 CAUSE_WAIT = 2.0  # s the launcher waits, after the actuation went safe, for a dying service
+PREROLL = 3.0
+"""s from the epoch's choice (every service up) to rig time 0: the services of the rig host
+set up in the first 2 s (arm at rig time -1 s), then the loop runs a second before the start."""
+ARM_AT = -1.0  # rig time of the arm [s]
 
 
 def service_file(
     out: Path, name: str, dep: Deployment, host: Host, config: Config, epoch: float,
-    extra: dict[str, Any], run: str = "",
+    extra: dict[str, Any], run: str = "", epoch_file: str = "",
 ) -> Path:
-    service = {"rig": dep.rig, "epoch": epoch, "out": str(out), "run": run,
+    service = {"rig": dep.rig, "epoch": epoch, "epoch_file": epoch_file, "out": str(out),
+               "run": run,
                **extra.get("*", {}), **extra.get(name, {})}
     zen = {
         "mode": dep.mode,
@@ -367,9 +375,15 @@ class Launcher:
                 orchestrator_sub = session.liveliness().declare_subscriber(
                     f"rthm/{self.dep.rig}/{LAUNCHER_TOKEN}/{self.dep.orchestrator}",
                     self._on_orchestrator, history=True)
-            epoch = time.monotonic() + self.startup
-            if not self.orchestrating:
-                epoch = 0.0  # services here use only the sample times in the messages
+            # the rig clock's epoch is chosen once every service is up (_orchestrate); until
+            # then rig time counts to the latest it can be
+            self.spawned = time.monotonic()
+            self.epoch = self.spawned + self.startup + PREROLL
+            epoch_file = ""
+            if self.orchestrating:  # this host's services wait for it before their set-up
+                self.epoch_file.unlink(missing_ok=True)
+                epoch_file = str(self.epoch_file)
+            # elsewhere the services use only the sample times in the messages (epoch 0)
             signals: list[int] = []
 
             cleaning = threading.Event()
@@ -387,28 +401,29 @@ class Launcher:
             previous = {sig: signal.signal(sig, on_signal)
                         for sig in (signal.SIGINT, signal.SIGTERM)}
             code = 1
-            self.steal = StealMeter(lambda: time.monotonic() - epoch)
+            self.steal = StealMeter(self.rig_time)
             try:
                 if self.orchestrating:  # the host the test is judged on: the rig's
                     self.steal.start()
                 for members in self.host.processes:
                     self._spawn(members, [
-                        service_file(self.out, name, self.dep, self.host, self.config, epoch,
-                                      self.extra, self.run_id if self.orchestrating else "")
+                        service_file(self.out, name, self.dep, self.host, self.config, 0.0,
+                                     self.extra, self.run_id if self.orchestrating else "",
+                                     epoch_file)
                         for name in members])
-                code = self._orchestrate(control, epoch, duration) if self.orchestrating \
+                code = self._orchestrate(control, duration) if self.orchestrating \
                     else self._follow()
             except Interrupted as exc:
                 if self.orchestrating and self.problem is None:
                     self.problem = f"interrupted by {exc} at the launcher"
-                    self.ended_at = time.monotonic() - epoch
+                    self.ended_at = self.rig_time()
                 raise
             finally:
                 cleaning.set()
                 if self.orchestrating and code != 0:
                     # on every way out but a normal stop, every host's actuation goes safe
                     try:
-                        self._control(control, "estop", time.monotonic() - epoch)
+                        self._control(control, "estop", self.rig_time())
                     except Exception:  # the session may be gone; the local SIGTERMs remain
                         pass
                 # the actuation first, given its stop time to hold and disable, then the rest
@@ -466,13 +481,49 @@ class Launcher:
             never = sorted(wanted - self.alive)
         return f"service(s) never appeared: {', '.join(never)}"
 
-    def _orchestrate(self, control: Any, epoch: float, duration: float) -> int:
-        clock = lambda: time.monotonic() - epoch  # noqa: E731 - the rig clock
-        problem = self._wait_alive(epoch - 1.0) or self._check_configs()
+    @property
+    def epoch_file(self) -> Path:
+        return self.out / "services" / "epoch.json"
+
+    def rig_time(self) -> float:
+        """The rig clock (before the epoch is chosen: counting to the latest it can be)."""
+        return time.monotonic() - self.epoch
+
+    def _wait_ready(self) -> str | None:
+        """Every service set up (its status says ``ready``) before the arm, else the first that
+        is not, named."""
+        waiting = list(self.dep.all_services())
+        while waiting:
+            dead = self._dead()
+            if dead:
+                return dead
+            try:
+                if status_of(self.session, self.dep.rig, waiting[0], timeout=0.5).get("ready"):
+                    waiting.pop(0)
+                    continue
+            except TimeoutError:
+                pass
+            if self.rig_time() > ARM_AT:
+                return (f"service {waiting[0]} had not finished its set-up at rig time "
+                        f"{ARM_AT:g} s ({PREROLL + ARM_AT:g} s after the epoch was given)")
+            time.sleep(0.02)
+        return None
+
+    def _orchestrate(self, control: Any, duration: float) -> int:
+        clock = self.rig_time
+        problem = self._wait_alive(self.spawned + self.startup) or self._check_configs()
         if problem:
             print(f"rthm launch: {problem}", file=sys.stderr)
             return 1
-        while clock() < -1.0:
+        self.epoch = time.monotonic() + PREROLL
+        write_epoch(self.epoch_file, self.epoch, self.run_id)
+        print(f"rthm launch: every service is up after {self.epoch - PREROLL - self.spawned:.1f}"
+              f" s; the test starts in {PREROLL:g} s", file=sys.stderr, flush=True)
+        problem = self._wait_ready()
+        if problem:  # before the start: nothing to report
+            print(f"rthm launch: {problem}", file=sys.stderr)
+            return 1
+        while clock() < ARM_AT:
             time.sleep(0.01)
         self._control(control, "arm", clock())
         while clock() < 0.0:
@@ -682,7 +733,9 @@ def _report_incomplete(launcher: Launcher, out: Path, config: Config, name: str,
             config.loop.period * 8, min(config.run.duration, launcher.ended_at)))
         result = collect(out, dataclasses.replace(config, run=short), name)
     except (ConfigError, ValueError, OSError) as exc:
-        print(f"rthm launch: no report of the incomplete run: {exc}", file=sys.stderr)
+        print(f"rthm launch: incomplete run ({launcher.problem}, at rig time "
+              f"{launcher.ended_at:.2f} s); no report of it, too little was logged to judge "
+              f"({exc})", file=sys.stderr)
         return code
     result.kpis["ended"] = ended
     _add_host_steal(launcher, result, short.duration)

@@ -17,11 +17,12 @@ Both share one lock around the physics. The rig services open the two pty paths 
 stable symlinks ``--motor-link`` / ``--sensor-link``) exactly as they would open
 ``/dev/ttyUSB0`` and ``/dev/ttyACM0``: nothing else tells them apart from the bench.
 
-Faults can be scheduled at emulator times (``--fault KIND@SECONDS``) to rehearse what the
-rig side does when hardware misbehaves: ``motor-unplug`` / ``sensor-unplug`` (the pty goes
-away), ``motor-silent`` (the controller stops answering), ``motor-overtemperature`` (the drive
-disables itself and says so), ``sensor-stall`` (no more frames), ``sensor-corrupt`` (every
-frame bit-flipped for ``--burst`` seconds).
+Faults can be scheduled at emulator times (``--fault KIND@SECONDS``), or counted from the
+drive's first enable (``--fault KIND@+SECONDS``: the arm, one second before a launched test
+starts), to rehearse what the rig side does when hardware misbehaves: ``motor-unplug`` /
+``sensor-unplug`` (the pty goes away), ``motor-silent`` (the controller stops answering),
+``motor-overtemperature`` (the drive disables itself and says so), ``sensor-stall`` (no more
+frames), ``sensor-corrupt`` (every frame bit-flipped for ``--burst`` seconds).
 
 With ``--truth FILE`` the emulator writes the true physical state (mass position, wire
 tension, motor angle) at 100 Hz to a CSV file when it stops: what a lab would measure with an
@@ -68,13 +69,15 @@ def motion_controller_emulator(
     gear_ratio: float = DEFAULT_GEAR_RATIO,
     baudrate: int | None = None,
     lock: threading.Lock | None = None,
+    enabled: Callable[[], None] | None = None,
 ) -> FaulhaberEmulator:
     """An MCBL 3006 S emulator (not started) that moves ``rig``'s motor model.
 
     ``M`` becomes ``rig.command(θ_target, clock())``, ``POS`` answers the rig's motor angle,
     ``EN``/``DI`` enable and disable the rig's motor; each under ``lock`` when given (the
     physics runs in another thread). ``baudrate`` None answers at once (model-in-the-loop
-    runs); a rate spends the line time of every character.
+    runs); a rate spends the line time of every character. ``enabled`` is called after each
+    enable.
     """
     guard = lock if lock is not None else contextlib.nullcontext()
 
@@ -89,6 +92,8 @@ def motion_controller_emulator(
     def on_enable() -> None:
         with guard:
             rig.enable()
+        if enabled is not None:
+            enabled()
 
     def on_disable() -> None:
         with guard:
@@ -102,24 +107,27 @@ def motion_controller_emulator(
 
 @dataclass(frozen=True)
 class Fault:
-    """One scheduled fault: ``kind`` (see :data:`FAULT_KINDS`) at emulator time ``at`` [s]."""
+    """One scheduled fault: ``kind`` (see :data:`FAULT_KINDS`) at emulator time ``at`` [s],
+    or ``at`` after the drive was first enabled (``after_enable``)."""
 
     kind: str
     at: float
+    after_enable: bool = False
 
     @classmethod
     def parse(cls, text: str) -> Fault:
         kind, sep, at = text.partition("@")
         if kind not in FAULT_KINDS or not sep:
-            raise ValueError(f"--fault must be KIND@SECONDS with KIND one of "
+            raise ValueError(f"--fault must be KIND@SECONDS or KIND@+SECONDS with KIND one of "
                              f"{', '.join(FAULT_KINDS)} (got {text!r})")
+        after_enable = at.startswith("+")
         try:
-            seconds = float(at)
+            seconds = float(at[1:] if after_enable else at)
         except ValueError:
             raise ValueError(f"--fault {text!r}: {at!r} is not a number of seconds") from None
         if not (math.isfinite(seconds) and seconds >= 0.0):
             raise ValueError(f"--fault {text!r}: the time must be finite and >= 0 s")
-        return cls(kind, seconds)
+        return cls(kind, seconds, after_enable)
 
 
 class EmulatedRig:
@@ -151,10 +159,19 @@ class EmulatedRig:
         self.rig = VirtualRig(config.rig, seed=seed, tension=tension, attached=attached)
         self.lock = threading.Lock()
         rig, lock = self.rig, self.lock
+        self.enabled_at = math.nan  # emulator time of the drive's first enable
+        self._enabled = threading.Event()
+
+        def enabled() -> None:
+            if not self._enabled.is_set():
+                self.enabled_at = self.elapsed
+                self._enabled.set()
+
         self.motion = motion_controller_emulator(
             rig, lambda: rig.state.t, increments_per_rev=hardware.increments_per_rev,
             gear_ratio=hardware.gear_ratio,
-            baudrate=hardware.motor_baudrate if line_time else None, lock=lock)
+            baudrate=hardware.motor_baudrate if line_time else None, lock=lock,
+            enabled=enabled)
         # (physics t, x_P, tension, θ_M, θ_M target, CLOCK_MONOTONIC when it was computed)
         self.truth: list[tuple[float, float, float, float, float, float]] = []
         self._frames = 0
@@ -173,11 +190,11 @@ class EmulatedRig:
         self.frontend = FrontEndEmulator(sample, rate=rate, seed=seed)
         self.hardware = dataclasses.replace(hardware, motor_port="",
                                             sensor_port=self.frontend.path)
-        self.faults = tuple(sorted(faults, key=lambda f: f.at))
+        self.faults = tuple(sorted(faults, key=lambda f: (f.after_enable, f.at)))
         self.burst = burst
         self.applied: list[tuple[float, str]] = []
         self._stop = threading.Event()
-        self._scheduler: threading.Thread | None = None
+        self._schedulers: list[threading.Thread] = []
         self._started = math.nan
 
     def __enter__(self) -> EmulatedRig:
@@ -185,10 +202,11 @@ class EmulatedRig:
         self.hardware = dataclasses.replace(self.hardware, motor_port=self.motion.path)
         self.frontend.start()
         self._started = time.monotonic()
-        if self.faults:
-            self._scheduler = threading.Thread(target=self._schedule, name="rthm-faults",
-                                               daemon=True)
-            self._scheduler.start()
+        for fault in self.faults:  # one waiter each: an enable may come before or after
+            thread = threading.Thread(target=self._schedule, args=(fault,), name="rthm-fault",
+                                      daemon=True)
+            thread.start()
+            self._schedulers.append(thread)
         return self
 
     def __exit__(
@@ -198,8 +216,8 @@ class EmulatedRig:
         tb: TracebackType | None,
     ) -> None:
         self._stop.set()
-        if self._scheduler is not None:
-            self._scheduler.join(timeout=2.0)
+        for thread in self._schedulers:
+            thread.join(timeout=2.0)
         self.frontend.stop()
         self.motion.stop()
 
@@ -231,10 +249,14 @@ class EmulatedRig:
             raise ValueError(f"unknown fault {kind!r}")
         self.applied.append((self.elapsed, kind))
 
-    def _schedule(self) -> None:
-        for fault in self.faults:
-            if self._stop.wait(max(0.0, fault.at - self.elapsed)):
-                return
+    def _schedule(self, fault: Fault) -> None:
+        at = fault.at
+        if fault.after_enable:
+            while not self._enabled.wait(0.05):
+                if self._stop.is_set():
+                    return
+            at += self.enabled_at
+        if not self._stop.wait(max(0.0, at - self.elapsed)):
             print(f"rthm emulate rig: fault {fault.kind} at {self.elapsed:.2f} s",
                   file=sys.stderr, flush=True)
             self.inject(fault.kind)
@@ -273,7 +295,8 @@ def add_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) 
     sp.add_argument("--motor-link", help="also make this symlink to the motor pty")
     sp.add_argument("--sensor-link", help="also make this symlink to the sensor pty")
     sp.add_argument("--fault", action="append", default=[], metavar="KIND@SECONDS",
-                    help=f"schedule a fault ({', '.join(FAULT_KINDS)})")
+                    help=f"schedule a fault ({', '.join(FAULT_KINDS)}) at emulator time "
+                         "SECONDS, or +SECONDS after the drive's first enable")
     sp.add_argument("--burst", type=float, default=1.0,
                     help="how long sensor-corrupt lasts [s] (default 1)")
     sp.add_argument("--truth", metavar="FILE", help="write the true state (CSV) at exit")

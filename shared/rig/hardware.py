@@ -43,7 +43,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
-from rthm.config import Config, ConfigError
+from rthm.config import Config, ConfigError, param, reference_table, section_from_dict
 from rthm.rig.faulhaber import (
     BAUDRATES,
     DEFAULT_GEAR_RATIO,
@@ -74,47 +74,60 @@ POS_SLOT = 0.003  # s: a POS exchange of up to 10 answer digits is 2.6 ms at 576
 # -- configuration ------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class HardwareConfig:
-    """The ``[hardware]`` table: which backend, where its devices are, the calibration file,
-    and how far ``rthm rig check`` may move the motor.
+    """The `[hardware]` table of a deployment: which rig backend the rig service runs, where its
+    devices are, the calibration file, and how far `rthm rig check` may move the motor
+    (docs/hardware.md). No table: the virtual rig."""
 
-    ``motor_run_baudrate`` (0: keep ``motor_baudrate``) switches the motion controller's line
-    to that rate after connecting (``BAUD``), then the port; the controller keeps it until
-    power-off unless saved there, so the next connect tries ``motor_baudrate`` first.
-    """
-
-    backend: str = "serial"
-    motor_port: str = ""
-    sensor_port: str = ""
-    motor_baudrate: int = 9600
-    motor_run_baudrate: int = 0
-    sensor_baudrate: int = DEFAULT_BAUDRATE
-    motor_timeout: float = 0.2
-    sensor_timeout: float = 0.1
-    node: int = -1  # node prefix of the motion controller's commands; < 0: none
-    increments_per_rev: int = DEFAULT_INCREMENTS_PER_REV
-    gear_ratio: float = DEFAULT_GEAR_RATIO
-    calibration: str = ""  # TOML file from `rthm identify --write-config` ("" : none)
-    # s between the rig service's ticks (front-end frame, controller answers, sense); the
-    # virtual rig ticks at service.stream_period instead
-    poll_period: float = 0.001
-    # soft limits of the motor target [rad, output shaft]: the motor follows the wheel (8.2),
-    # which turns x_P/r; the thesis' Case I/II reach 7.6/8.2 rad, so ±2 turns (0.63 m of wire
-    # at r = 0.05 m)
-    angle_min: float = -4.0 * math.pi
-    angle_max: float = 4.0 * math.pi
-    # rthm rig check's test move
-    move: float = 0.05
-    move_limit: float = 0.2
-    tolerance: float = 0.002
-    settle_time: float = 2.0
+    backend: str = param("serial", "-", "serial: the FAULHABER motion controller and the sensor "
+                         "front-end on serial ports; virtual: the virtual rig",
+                         choices=BACKENDS)
+    motor_port: str = param("", "-", "the motion controller's serial port (e.g. "
+                            "`/dev/ttyUSB0`, or a pyserial URL)")
+    sensor_port: str = param("", "-", "the sensor front-end's serial port (e.g. `/dev/ttyACM0`)")
+    motor_baudrate: int = param(9600, "bit/s", "the motion controller's line rate at power-up "
+                                f"({', '.join(map(str, BAUDRATES))})", lo=1)
+    motor_run_baudrate: int = param(0, "bit/s", "switch the controller's line to this rate "
+                                    "after connecting (`BAUD`, then the port); it keeps it "
+                                    "until power-off unless saved there, so the next connect "
+                                    "tries `motor_baudrate` first; 0: stay at "
+                                    "`motor_baudrate`", lo=0)
+    sensor_baudrate: int = param(DEFAULT_BAUDRATE, "bit/s", "the sensor front-end's line rate",
+                                 lo=0, lo_open=True)
+    motor_timeout: float = param(0.2, "s", "longest wait for a controller's answer: a silent "
+                                 "controller must be noticed within a test", lo=0.0,
+                                 lo_open=True, hi=2.0)
+    sensor_timeout: float = param(0.1, "s", "longest wait for a front-end frame", lo=0.0,
+                                  lo_open=True, hi=1.0)
+    node: int = param(-1, "-", "node number prefixed to the controller's commands (0-255, "
+                      "several controllers on one line); -1: none", lo=-1, hi=255)
+    increments_per_rev: int = param(DEFAULT_INCREMENTS_PER_REV, "-", "encoder increments per "
+                                    "motor revolution", lo=0, lo_open=True)
+    gear_ratio: float = param(DEFAULT_GEAR_RATIO, "-", "motor revolutions per output-shaft "
+                              "revolution", lo=0.0, lo_open=True)
+    calibration: str = param("", "-", "TOML file from `rthm identify --write-config` (relative "
+                             "to the deployment file); its values override the case's "
+                             "`rig.*`; empty: none")
+    poll_period: float = param(0.001, "s", "the rig service's tick (front-end frame, "
+                               "controller answers, sense); the virtual rig ticks at "
+                               "`service.stream_period` instead", lo=0.0, lo_open=True,
+                               hi=0.02)
+    angle_min: float = param(-4.0 * math.pi, "rad", "soft limit of the motor target (output "
+                             "shaft); the thesis' Case I/II reach 7.6/8.2 rad, so ±2 turns "
+                             "(0.63 m of wire at r = 0.05 m)", lo=-100.0, hi=100.0)
+    angle_max: float = param(4.0 * math.pi, "rad", "soft limit of the motor target; above "
+                             "`angle_min`", lo=-100.0, hi=100.0)
+    move: float = param(0.05, "rad", "`rthm rig check`'s test move (non-zero, within "
+                        "`move_limit`)")
+    move_limit: float = param(0.2, "rad", "the largest test move `rthm rig check` accepts",
+                              lo=0.0, lo_open=True)
+    tolerance: float = param(0.002, "rad", "`rthm rig check`: how close the read-back must "
+                             "come to the target (below `move`)", lo=0.0, lo_open=True)
+    settle_time: float = param(2.0, "s", "`rthm rig check`: how long the move may take",
+                               lo=0.0, lo_open=True)
 
 
 VIRTUAL = HardwareConfig(backend="virtual")
 """What a deployment without a ``[hardware]`` table runs on."""
-
-_POSITIVE = {"motor_baudrate", "sensor_baudrate", "motor_timeout", "sensor_timeout", "poll_period",
-             "increments_per_rev", "gear_ratio", "move_limit", "tolerance", "settle_time"}
-
 
 def hardware_from_dict(data: Mapping[str, Any], *, base: Path | None = None) -> HardwareConfig:
     """Validate a ``[hardware]`` table; one :class:`ConfigError` line naming the key if bad.
@@ -122,41 +135,7 @@ def hardware_from_dict(data: Mapping[str, Any], *, base: Path | None = None) -> 
     A relative ``calibration`` path is taken relative to ``base`` (the folder of the file
     that holds the table) and must exist.
     """
-    if not isinstance(data, Mapping):
-        raise ConfigError(f"[hardware] must be a table (got {data!r})")
-    known = {f.name: f for f in dataclasses.fields(HardwareConfig)}
-    values: dict[str, Any] = {}
-    for key, value in data.items():
-        f = known.get(key)
-        if f is None:
-            raise ConfigError(f"unknown key hardware.{key} (known: {', '.join(known)})")
-        kind = f.type if isinstance(f.type, str) else f.type.__name__
-        if kind == "str":
-            if not isinstance(value, str):
-                raise ConfigError(f"hardware.{key} must be a string (got {value!r})")
-        elif kind == "int":
-            if isinstance(value, bool) or not isinstance(value, int):
-                raise ConfigError(f"hardware.{key} must be an integer (got {value!r})")
-        else:
-            if isinstance(value, bool) or not isinstance(value, int | float) or not (
-                math.isfinite(value)
-            ):
-                raise ConfigError(f"hardware.{key} must be a finite number (got {value!r})")
-            value = float(value)
-        if key in _POSITIVE and not value > 0:
-            raise ConfigError(f"hardware.{key} must be > 0 (got {value!r})")
-        values[key] = value
-    hw = HardwareConfig(**values)
-    if hw.backend not in BACKENDS:
-        raise ConfigError(f"hardware.backend must be one of {', '.join(BACKENDS)} "
-                          f"(got {hw.backend!r})")
-    for key, most in (("motor_timeout", 2.0), ("sensor_timeout", 1.0), ("poll_period", 0.02)):
-        if getattr(hw, key) > most:
-            raise ConfigError(f"hardware.{key} must be <= {most:g} s (got {getattr(hw, key):g}):"
-                              " a silent device must be noticed within a test")
-    if max(abs(hw.angle_min), abs(hw.angle_max)) > 100.0:
-        raise ConfigError("hardware.angle_min and angle_max must be within ±100 rad (got "
-                          f"{hw.angle_min:g}, {hw.angle_max:g})")
+    hw: HardwareConfig = section_from_dict("hardware", HardwareConfig, data)
     if hw.motor_port and hw.sensor_port and (
             os.path.realpath(hw.motor_port) == os.path.realpath(hw.sensor_port)):
         raise ConfigError(f"hardware.motor_port and sensor_port are the same device "
@@ -164,8 +143,6 @@ def hardware_from_dict(data: Mapping[str, Any], *, base: Path | None = None) -> 
     if not hw.angle_min < hw.angle_max:
         raise ConfigError(f"hardware.angle_min must be < hardware.angle_max (got "
                           f"{hw.angle_min:g}, {hw.angle_max:g})")
-    if hw.node > 255:
-        raise ConfigError(f"hardware.node must be 0..255, or < 0 for none (got {hw.node})")
     for key in ("motor_baudrate", "motor_run_baudrate"):
         rate = getattr(hw, key)
         if not (rate in BAUDRATES or (key == "motor_run_baudrate" and rate == 0)):
@@ -185,6 +162,11 @@ def hardware_from_dict(data: Mapping[str, Any], *, base: Path | None = None) -> 
             raise ConfigError(f"hardware.calibration: no such file {path}")
         hw = dataclasses.replace(hw, calibration=str(path.resolve()))
     return hw
+
+
+def hardware_documentation() -> list[str]:
+    """The reference of the ``[hardware]`` table (docs/configuration.md)."""
+    return reference_table("hardware", HardwareConfig, "[hardware] (a deployment's rig backend)")
 
 
 def require_ports(hw: HardwareConfig) -> None:

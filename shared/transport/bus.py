@@ -31,7 +31,15 @@ from typing import Any
 import msgpack
 import zenoh
 
-from rthm.config import Config, ConfigError, from_dict, load_toml
+from rthm.config import (
+    Config,
+    ConfigError,
+    from_dict,
+    load_toml,
+    param,
+    reference_table,
+    section_from_dict,
+)
 from rthm.transport import messages
 from rthm.transport.roles import SAFETY_ORDER
 
@@ -41,23 +49,24 @@ log = logging.getLogger("rthm.transport.bus")
 
 @dataclass(frozen=True)
 class ZenohSettings:
-    """How a process joins the Zenoh network (DESIGN §5).
+    """How a service process joins the Zenoh network (DESIGN §5): the `[zenoh]` table of its
+    service configuration file, which the launcher writes from the deployment."""
 
-    ``mode`` peer (embedded default: peers on loopback, explicit endpoints, no multicast
-    scouting) or client (behind a router). ``lease`` [s] bounds how long a hung peer stays
-    alive to the others.
-    """
-
-    mode: str = "peer"
-    listen: tuple[str, ...] = ()
-    connect: tuple[str, ...] = ()
-    lease: float = 1.0
-    connect_timeout: float = 5.0
-    # mutual TLS (rthm.transport.security): the lab CA and this session's certificate and key;
-    # empty: plain TCP (the loopback default)
-    tls_ca: str = ""
-    tls_cert: str = ""
-    tls_key: str = ""
+    mode: str = param("peer", "-", "peer (the embedded default: peers on explicit endpoints, no "
+                      "multicast scouting), client (behind a router) or router",
+                      choices=("peer", "client", "router"))
+    listen: tuple[str, ...] = param((), "-", "endpoints this session listens on, e.g. "
+                                    "`[\"tcp/127.0.0.1:0\"]`")
+    connect: tuple[str, ...] = param((), "-", "endpoints this session connects to (the hub)")
+    lease: float = param(1.0, "s", "how long a hung peer stays alive to the others", lo=0.01,
+                         hi=60.0)
+    connect_timeout: float = param(5.0, "s", "how long the session tries to reach `connect` "
+                                   "before the service gives up", lo=0.0, lo_open=True,
+                                   hi=600.0)
+    tls_ca: str = param("", "-", "mutual TLS (rthm.transport.security): the lab CA's "
+                        "certificate; the three TLS keys go together; empty: plain TCP")
+    tls_cert: str = param("", "-", "this session's certificate (its common name is its role)")
+    tls_key: str = param("", "-", "this session's private key")
 
     def zenoh_config(self, *, access_control: dict[str, Any] | None = None) -> zenoh.Config:
         """The session's configuration; ``access_control`` (a router's policy,
@@ -86,28 +95,38 @@ class ZenohSettings:
 
 @dataclass(frozen=True)
 class ServiceSettings:
-    """The ``[service]`` and ``[zenoh]`` tables of a service configuration file."""
+    """The `[service]` table of a service configuration file (with its `[zenoh]` and, for the
+    rig, `[hardware]` tables). The launcher sets `rig`, `epoch`, `epoch_file`, `out` and `run`;
+    the others come from a deployment's `[settings.SERVICE]` tables and `--service-set`."""
 
-    rig: str = "lab"
-    epoch: float = 0.0  # CLOCK_MONOTONIC of the rig host at rig time 0 [s]
-    out: str = "runs/distributed"
-    stop_timeout: float = 3.0
-    # actuation: oldest force reference (and estimate) it acts on [s]. 0.5 s rides out the
-    # scheduling stalls of a loaded 2-core machine; the feedforward's wheel angle stays live.
-    staleness: float = 0.5
-    safe_hold: float = 0.5  # actuation: hold pretension this long before disabling [s]
-    # a message dated more than this ahead of the receiver's rig clock is refused [s] (on the
-    # rig host every sender shares the clock: its messages are never dated ahead)
-    future: float = 0.02
-    # the run id of the orchestrating launcher (on its host): an arm or start of another run
-    # is refused; "" takes any (a host without the orchestrator)
-    run: str = ""
-    stream_period: float = 0.004  # virtual rig: raw frame period [s]
-    actuator_delay: float = -1.0  # estimation: h_act [s]; < 0 takes predictor.horizon
-    fixed_horizon: bool = False  # estimation: predictor.fixed_latency, not the measured one
-    # SCHED_FIFO priority of the process (1-99; 0: the normal scheduler). Threads started
-    # after it, Zenoh's among them, inherit it. Needs root or CAP_SYS_NICE (LimitRTPRIO).
-    priority: int = 0
+    rig: str = param("lab", "-", "the rig's name, the first level of every key expression "
+                     "(`rthm/<rig>/...`); set by the launcher")
+    epoch: float = param(0.0, "s", "CLOCK_MONOTONIC of the rig host at rig time 0; 0: this host "
+                         "does not share the rig clock (it judges times by the messages); set "
+                         "by the launcher", lo=0.0)
+    epoch_file: str = param("", "-", "the orchestrating launcher's epoch file (its own host's "
+                            "services): the service waits for it after joining Zenoh and "
+                            "before its set-up, and takes `epoch` from it; set by the launcher")
+    out: str = param("runs/distributed", "-", "the run's folder (the logger writes `log/` "
+                     "there); set by the launcher")
+    run: str = param("", "-", "the orchestrating launcher's run id: an arm or start of another "
+                     "run is refused; empty takes any (a host without the orchestrator); set by "
+                     "the launcher")
+    stop_timeout: float = param(3.0, "s", "how long the shutdown (safe output, close) may take "
+                                "before the process forces itself out", lo=0.0, lo_open=True,
+                                hi=60.0)
+    staleness: float = param(0.5, "s", "actuation: the oldest force reference (and estimate) "
+                             "it acts on; older, it goes safe", lo=0.0, lo_open=True, hi=10.0)
+    safe_hold: float = param(0.5, "s", "actuation: how long it holds the minimum tension "
+                             "before it disables the drive", lo=0.0, hi=10.0)
+    future: float = param(0.02, "s", "a message dated more than this ahead of the receiver's "
+                          "rig clock is refused and counted (on the rig host every sender "
+                          "shares the clock)", lo=0.0, lo_open=True, hi=10.0)
+    stream_period: float = param(0.004, "s", "virtual rig: the raw frame period", lo=0.0,
+                                 lo_open=True, hi=1.0)
+    priority: int = param(0, "-", "SCHED_FIFO priority of the process (1-99; 0: the normal "
+                          "scheduler); its threads, Zenoh's among them, inherit it. Needs root "
+                          "or CAP_SYS_NICE (LimitRTPRIO=)", lo=0, hi=99)
     zenoh: ZenohSettings = field(default_factory=ZenohSettings)
     # the deployment's [hardware] table as given (the rig service validates and opens it:
     # rthm.rig.hardware); empty: the virtual rig
@@ -120,75 +139,30 @@ def _check(cond: bool, message: str) -> None:
 
 
 def settings_from_dict(data: dict[str, Any]) -> ServiceSettings:
-    service = dict(data.get("service", {}))
-    z = dict(data.get("zenoh", {}))
+    """The ``[service]``, ``[zenoh]`` and ``[hardware]`` tables of a service configuration
+    file, validated (one :class:`ConfigError` line naming the key)."""
     hardware = data.get("hardware", {})
     _check(isinstance(hardware, dict), f"[hardware] must be a table (got {hardware!r})")
-    known = {f for f in ServiceSettings.__dataclass_fields__ if f not in ("zenoh", "hardware")}
-    for key, value in service.items():
-        _check(key in known, f"unknown key service.{key}")
-        default = ServiceSettings.__dataclass_fields__[key].default
-        kind = type(default)
-        ok = (isinstance(value, bool) if kind is bool
-              else isinstance(value, int | float) and not isinstance(value, bool)
-              if kind is float
-              else isinstance(value, kind) and not isinstance(value, bool))
-        _check(ok, f"service.{key} must be {kind.__name__} (got {value!r})")
-    zknown = set(ZenohSettings.__dataclass_fields__)
-    for key in z:
-        _check(key in zknown, f"unknown key zenoh.{key}")
-    for key in ("listen", "connect"):
-        value = z.get(key, [])
-        _check(isinstance(value, list | tuple) and all(isinstance(e, str) and e for e in value),
-               f"zenoh.{key} must be a list of endpoints like \"tcp/127.0.0.1:7447\" "
-               f"(got {value!r})")
-    for key in ("lease", "connect_timeout"):
-        value = z.get(key, 1.0)
-        _check(isinstance(value, int | float) and not isinstance(value, bool),
-               f"zenoh.{key} must be a number of seconds (got {value!r})")
-    _check(isinstance(z.get("mode", "peer"), str), f"zenoh.mode must be a string (got "
-           f"{z.get('mode')!r})")
-    tls = {key: z.get(key, "") for key in ("tls_ca", "tls_cert", "tls_key")}
-    for key, value in tls.items():
-        _check(isinstance(value, str), f"zenoh.{key} must be a file path (got {value!r})")
+    zs = section_from_dict("zenoh", ZenohSettings, data.get("zenoh", {}))
+    for key in ("tls_ca", "tls_cert", "tls_key"):
+        value = getattr(zs, key)
         _check(not value or Path(value).is_file(), f"zenoh.{key}: no such file {value}")
-    _check(all(tls.values()) or not any(tls.values()),
+    tls = (zs.tls_ca, zs.tls_cert, zs.tls_key)
+    _check(all(tls) or not any(tls),
            "zenoh.tls_ca, tls_cert and tls_key go together (mutual TLS)")
-    zs = ZenohSettings(
-        mode=z.get("mode", "peer"),
-        listen=tuple(z.get("listen", ())),
-        connect=tuple(z.get("connect", ())),
-        lease=float(z.get("lease", 1.0)),
-        connect_timeout=float(z.get("connect_timeout", 5.0)),
-        **tls,
-    )
-    _check(zs.mode in ("peer", "client", "router"), f"zenoh.mode must be peer, client or "
-           f"router (got {zs.mode!r})")
-    _check(0.01 <= zs.lease <= 60, f"zenoh.lease must be in [0.01, 60] s (got {zs.lease})")
-    _check(0 < zs.connect_timeout <= 600,
-           f"zenoh.connect_timeout must be in (0, 600] s (got {zs.connect_timeout})")
-    s = ServiceSettings(zenoh=zs, hardware=dict(hardware), **service)
+    service = data.get("service", {})
+    for key in ("zenoh", "hardware"):  # tables of their own, not keys of [service]
+        _check(key not in service, f"unknown key service.{key} (it is a table: [{key}])")
+    s = section_from_dict("service", ServiceSettings, service)
     _check(bool(s.rig) and "/" not in s.rig and "*" not in s.rig,
            f"service.rig must be a plain name (got {s.rig!r})")
-    for key in ("epoch", "stop_timeout", "staleness", "safe_hold", "future", "stream_period",
-                "actuator_delay"):
-        value = getattr(s, key)
-        _check(math.isfinite(value), f"service.{key} must be finite (got {value!r})")
-    _check(math.isfinite(zs.lease) and math.isfinite(zs.connect_timeout),
-           f"zenoh.lease and zenoh.connect_timeout must be finite (got {zs.lease!r}, "
-           f"{zs.connect_timeout!r})")
-    _check(0 < s.staleness <= 10, f"service.staleness must be in (0, 10] s (got {s.staleness})")
-    _check(0 < s.stop_timeout <= 60,
-           f"service.stop_timeout must be in (0, 60] s (got {s.stop_timeout})")
-    _check(0 <= s.safe_hold <= 10, f"service.safe_hold must be in [0, 10] s (got {s.safe_hold})")
-    _check(0 < s.future <= 10, f"service.future must be in (0, 10] s (got {s.future})")
-    _check(0 < s.stream_period <= 1,
-           f"service.stream_period must be in (0, 1] s (got {s.stream_period})")
-    _check(s.actuator_delay <= 1, f"service.actuator_delay must be <= 1 s (got "
-           f"{s.actuator_delay})")
-    _check(0 <= s.priority <= 99,
-           f"service.priority must be an integer 0-99 (got {s.priority!r})")
-    return s
+    return dataclasses.replace(s, zenoh=zs, hardware=dict(hardware))
+
+
+def settings_documentation() -> list[str]:
+    """The reference of the ``[service]`` and ``[zenoh]`` tables (docs/configuration.md)."""
+    return [*reference_table("service", ServiceSettings, "[service] (a service's settings)"),
+            *reference_table("zenoh", ZenohSettings, "[zenoh] (a service's Zenoh session)")]
 
 
 def load_service_file(path: Path) -> tuple[ServiceSettings, Config]:
@@ -198,6 +172,27 @@ def load_service_file(path: Path) -> tuple[ServiceSettings, Config]:
     settings = settings_from_dict(data)
     case = {k: v for k, v in data.items() if k not in ("service", "zenoh", "hardware")}
     return settings, from_dict(case)
+
+
+def write_epoch(path: Path, epoch: float, run: str) -> None:
+    """Give the rig clock's epoch to the services of this host that wait for it (atomic)."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps({"epoch": epoch, "run": run}))
+    os.replace(tmp, path)
+
+
+def read_epoch(path: Path, run: str) -> float | None:
+    """The epoch in ``path`` if it is there, of run ``run`` ("" takes any), and a positive
+    finite CLOCK_MONOTONIC time; else None."""
+    try:
+        data = json.loads(path.read_text())
+        epoch = float(data["epoch"])
+        theirs = str(data["run"])
+    except (OSError, ValueError, TypeError, KeyError):
+        return None
+    if run and theirs != run:
+        return None
+    return epoch if math.isfinite(epoch) and epoch > 0.0 else None
 
 
 class RigClock:
@@ -296,6 +291,7 @@ class Service:
         # runs in its thread (subscribe(..., triggers=True))
         self.step_lock = threading.Lock()
         self.ready = threading.Event()  # setup() done: steps may run
+        self.began = False  # setup() was entered: make_safe() and close() have work
         self._finished = False  # loop_once said stop
         self.crashed = False  # a step run by another member's thread raised
         self.control_wakes: messages.Inbox | None = None  # whose waiters a command wakes
@@ -382,7 +378,8 @@ class Service:
     # -- running ---------------------------------------------------------------------------
     def _status_payload(self) -> bytes:
         body: dict[str, Any] = {
-            "service": self.name, "state": self.state, "pid": os.getpid(),
+            "service": self.name, "state": self.state, "ready": self.ready.is_set(),
+            "pid": os.getpid(),
             "uptime": time.monotonic() - self.started_at, "counters": dict(self.counters),
             "inboxes": {k: v.counters() for k, v in self.inboxes.items()},
             "control": self.control.counters(), "stopped_by": self.stopped_by,
@@ -463,8 +460,25 @@ class Service:
             f"rthm/{self.settings.rig}/{messages.HEALTH_PREFIX}/{self.name}"
         )
 
+    def await_epoch(self) -> bool:
+        """With ``service.epoch_file``: wait until the launcher writes the epoch there (once
+        every service of the deployment is up) and take it. False if stopped first."""
+        path = Path(self.settings.epoch_file)
+        while not self.stop.is_set():
+            epoch = read_epoch(path, self.settings.run)
+            if epoch is not None:
+                self.settings = dataclasses.replace(self.settings, epoch=epoch)
+                self.clock.epoch = epoch
+                return True
+            self.stop.wait(0.01)
+        return False
+
     def serve(self) -> int:
-        """Set up, then loop until stopped or :meth:`loop_once` says so. 0, or 1 on an error."""
+        """Take the epoch if it is to come, set up, then loop until stopped or
+        :meth:`loop_once` says so. 0, or 1 on an error."""
+        if self.settings.epoch_file and not self.await_epoch():
+            return 0  # stopped before the test was set up: nothing to make safe
+        self.began = True
         try:
             self.setup()
             quiet_collector()
@@ -512,14 +526,16 @@ class Service:
         # a step another member's thread began before the stop may still be running
         locked = self.step_lock.acquire(timeout=self.settings.stop_timeout / 2)
         try:
-            self.make_safe()
+            if self.began:
+                self.make_safe()
         except Exception:
             log.exception("%s: make_safe failed", self.name)
             code = code or 1
         finally:
             if locked:
                 self.step_lock.release()
-        self.close()
+        if self.began:
+            self.close()
         for sub in self._subs:
             sub.undeclare()
         self._queryable.undeclare()

@@ -11,13 +11,14 @@ good value. docs/messages.md is generated from :data:`STREAMS`.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import logging
 import math
 import threading
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import msgpack
 
@@ -196,6 +197,23 @@ def message(stream: str, *, seq: int, t: float, **values: Any) -> dict[str, Any]
     except DecodeError as exc:
         raise ValueError(str(exc)) from None
     return msg
+
+
+_D = TypeVar("_D")
+
+
+def values_of(stream: str, obj: Any) -> dict[str, Any]:
+    """The payload fields of ``stream`` taken from the same-named attributes of ``obj`` (a
+    runtime dataclass: an Estimate for ``predicted``), for :func:`message`; an attribute
+    ``obj`` lacks is an AttributeError naming it."""
+    return {f.name: getattr(obj, f.name) for f in STREAMS[stream].fields}
+
+
+def as_dataclass(cls: type[_D], msg: Mapping[str, Any]) -> _D:
+    """A runtime dataclass (a Measurement from ``state``, an Estimate from ``predicted``) from a
+    decoded message: each of its fields is the message's field of that name (KeyError naming
+    one the stream lacks)."""
+    return cls(**{f.name: msg[f.name] for f in dataclasses.fields(cls)})  # type: ignore[arg-type]
 
 
 _packers = threading.local()  # a msgpack Packer is not thread-safe: one per thread
