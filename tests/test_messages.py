@@ -152,3 +152,17 @@ def test_runtime_dataclasses_map_to_and_from_their_streams_by_field_name() -> No
         t=2.0, theta_e=0.5, x_us=0.1, force_meas=4.0, theta_M=0.6)
     with pytest.raises(KeyError, match="theta_e"):
         messages.as_dataclass(Measurement, {"t": 0.0})
+
+
+def test_a_run_signal_named_as_a_stream_field_has_that_fields_unit() -> None:
+    """The runtime's signal units (timeseries.csv, the report) and the stream table agree
+    wherever a name is shared: one name, one unit."""
+    from rthm.runtime.evaluate import UNITS
+
+    shared = 0
+    for stream in messages.STREAMS.values():
+        for f in stream.fields:
+            if f.name in UNITS:
+                shared += 1
+                assert UNITS[f.name] == f.unit, (stream.name, f.name)
+    assert shared >= 15

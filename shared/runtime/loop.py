@@ -269,11 +269,11 @@ class ReferenceBuffer:
     uses, for the state at ``t_k``, the reference for ``t_k − n·T``, where ``n`` is the
     smallest whole number of periods that covers the median round trip plus ``margin`` (0 when
     the reference comes back within the same tick, as in a co-located MIL run); it goes down
-    again only when one period fewer covers it with ``hysteresis`` seconds more to spare (a
-    quarter period was tried: a 55 ms round trip that once rose past 58 ms then kept an age of
-    80 ms instead of 60 ms for the rest of the run). A steady age
-    is what the substructure's horizon (horizon + age) can compensate; taking whichever
-    reference happens to be newest would switch between ages from tick to tick.
+    again only when one period fewer covers it with ``hysteresis`` seconds more to spare (with
+    too little, a round trip that rose once keeps the age a period longer for the rest of the
+    run). A steady age is what the substructure's horizon (horizon + age) can compensate;
+    taking whichever reference happens to be newest would switch between ages from tick to
+    tick.
 
     References rarely echo exactly ``t_k − n·T`` on a real network: a state sampled off the
     period grid, or one late reference, would otherwise make the age jump by a period, and a
@@ -282,10 +282,10 @@ class ReferenceBuffer:
     when the reference for it is late, extrapolated by the straight line through the newest
     reference and the newest one at least half a period older, for up to ``extrapolate``
     periods; beyond that the line's value there is held (its age then grows, and the
-    staleness limit of the actuation takes over). On the force references of a distributed
-    Case I run, the line through the newest two missed the late reference by 0.8/1.5/2.6 mN
-    (RMS) at 1/2/3 periods late, holding the newest by 29/56/84 mN; least-squares lines
-    through the newest 3, 4 or 6 missed by more.
+    staleness limit of the actuation takes over). The line through the newest two follows a
+    smooth reference to second order in the lateness; holding the newest is only first order,
+    and least-squares lines through more references lag behind a curving one.
+    (``tests/test_reference_buffer.py`` checks the interpolation and the extrapolation.)
     """
 
     def __init__(self, period: float, *, window: int = 25, margin: float = 0.002,

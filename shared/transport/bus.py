@@ -240,13 +240,12 @@ class LocalBus:
         every registered Inbox of ``stream``, run the members' steps, then call ``send``
         (the Zenoh put).
 
-        The motor command is the chain's critical output, so the steps come first: a Zenoh
-        put costs about 30 µs on a 2-core host, and putting ``state`` and ``predicted``
-        before the steps raised the 1 kHz sample → motor command median from 0.21 to 0.28-
-        0.34 ms. A remote subscriber of an intermediate stream (the substructure's
-        ``predicted``) gets it after the steps below it instead, about 0.1 ms later, and
-        that time is inside the loop latency the actuation measures and the horizon
-        compensates."""
+        The motor command is the chain's critical output, so the steps come first: a Zenoh put
+        before them would add its cost to the sample → motor command delay of every stage
+        below (``rthm bench latency`` measures the co-located chain). A remote subscriber of an
+        intermediate stream (the substructure's ``predicted``) gets it after the steps below
+        it instead, a fraction of a millisecond later, and that time is inside the loop
+        latency the actuation measures and the horizon compensates."""
         targets = self._inboxes.get(stream, ())
         for inbox, react in targets:
             inbox.put_message(msg, notify=react is None)
