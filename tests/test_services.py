@@ -183,7 +183,9 @@ def test_more_signals_never_cut_the_actuations_safe_hold_short(tmp_path: Path) -
             proc.send_signal(signal.SIGINT)
             code = proc.wait(timeout=10)
             took = time.monotonic() - sent
-            time.sleep(0.3)  # the last message's way here
+            until = time.monotonic() + 3.0  # the last message's way here: the disable
+            while commands[-1]["enabled"] and time.monotonic() < until:
+                time.sleep(0.01)
             stop.set()
             feeder.join()
             sub.undeclare()
