@@ -266,7 +266,7 @@ SYNCHRONOUS = pytest.mark.xfail(
 
 
 @pytest.mark.zenoh
-@pytest.mark.xdist_group("emulator")  # one at a time, beside the launches
+@pytest.mark.xdist_group("quality")  # test_distributed.QUALITY: it judges timing
 @pytest.mark.parametrize(("baud", "dead"), [
     (9600, 0.010), (9600, 0.019), (9600, 0.030), (57600, 0.019), (115200, 0.010),
     (115200, 0.019), (115200, 0.030)])

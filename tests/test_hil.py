@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_distributed import LOOP_PRIORITY, QUALITY_PRIORITY, loop_priority
+from test_distributed import LOOP_PRIORITY, QUALITY, QUALITY_PRIORITY, loop_priority
 
 from rthm.blocks import kpis
 from rthm.cases import resolve
@@ -26,9 +26,10 @@ from rthm.runtime import mil
 
 ROOT = Path(__file__).resolve().parents[1]
 RTHM = [sys.executable, "-m", "rthm.cli"]
-# one at a time (a launch on emulated hardware ticks at 1 kHz on both sides of the serial
-# lines: two at once would share the two cores with each other), beside the other launches;
-# the one that judges the loop's quality runs it at QUALITY_PRIORITY
+# the fault launches one at a time (a launch on emulated hardware ticks at 1 kHz on both sides
+# of the serial lines: two at once would share the two cores with each other), beside the
+# other launches; the one that judges the loop's quality is one of the QUALITY tests, at
+# QUALITY_PRIORITY (the test's own mark wins over the module's)
 pytestmark = [pytest.mark.zenoh, pytest.mark.xdist_group("hil")]
 STARTUP = 30.0  # s: the longest wait; the test starts 3 s after the services are up
 
@@ -119,6 +120,7 @@ def test_only_the_hardware_table_differs_from_the_virtual_deployment(tmp_path: P
     assert load_deployment(ROOT / "deploy" / "local.toml").hardware.backend == "virtual"
 
 
+@QUALITY
 def test_case_one_runs_on_emulated_hardware(hil_run: dict[str, object]) -> None:
     run = hil_run["run"]
     assert isinstance(run, subprocess.CompletedProcess)
@@ -144,6 +146,7 @@ def test_case_one_runs_on_emulated_hardware(hil_run: dict[str, object]) -> None:
     assert "Traceback" not in rig_log, rig_log
 
 
+@QUALITY
 def test_hil_agrees_with_mil_at_the_measured_delays(hil_run: dict[str, object]) -> None:
     """Acceptance 1: MIL on the same rig parameters, with the loop latency and the command
     delay the run measured, gives the same physical mass motion (x_P NRMSE < 5 %)."""
