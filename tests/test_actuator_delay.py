@@ -9,13 +9,15 @@ true motor angle, from a least-squares sine fit (not the estimator's cross-corre
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import itertools
+import json
 import math
 import os
+import subprocess
+import sys
 import time
-from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -242,22 +244,6 @@ def sine_phase(t: np.ndarray, x: np.ndarray) -> float:
     return math.atan2(b, a)
 
 
-@contextlib.contextmanager
-def realtime(priority: int) -> Iterator[None]:
-    """This thread, and the threads it starts meanwhile (the emulator's), at SCHED_FIFO
-    ``priority`` (nothing if 0): the emulator and the driver keep their real time whatever
-    else runs, as the bench's would."""
-    if not priority:
-        yield
-        return
-    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
-    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    try:
-        yield
-    finally:
-        os.sched_setscheduler(0, policy, param)
-
-
 SYNCHRONOUS = pytest.mark.xfail(
     reason="9600 baud: the line carries one LA + M + POS batch every 40 ms and no POS of its "
     "own, so every read-back falls at one phase of the target's hold and sees the motor at "
@@ -265,32 +251,24 @@ SYNCHRONOUS = pytest.mark.xfail(
     "+1.9 to +2.2 ms off the truth (10 and 19 ms: +0.4 and -1.4 ms)", strict=False)
 
 
-@pytest.mark.zenoh
-@pytest.mark.xdist_group("quality")  # test_distributed.QUALITY: it judges timing
-@pytest.mark.parametrize(("baud", "dead"), [
-    (9600, 0.010), (9600, 0.019), (9600, 0.030), (57600, 0.019), (115200, 0.010),
-    (115200, 0.019), (115200, 0.030)])
-def test_on_the_emulated_hardware_the_estimate_is_within_2_ms_of_the_truth(
-        baud: int, dead: float, request: pytest.FixtureRequest) -> None:
+def emulated_experiment(baud: int, dead: float) -> dict[str, float]:
     """A 20 ms loop sends a 0.5 Hz sine through the FAULHABER driver to the emulator, as the
     rig service does, and feeds the estimator as the rig service does (targets at their
     sample time, POS read-backs at the instant the controller took them; from 57600 baud
-    the backend puts a POS of its own between the targets)."""
-    if baud == 9600 and dead == 0.030:
-        request.applymarker(SYNCHRONOUS)
-    assert_lone_positions = baud >= 57600  # the backend's own POS between the targets
+    the backend puts a POS of its own between the targets). Returns the estimate, the true
+    equivalent delay (the phase of the emulator's motor angle against the commands), and the
+    backend's count of its own POS exchanges."""
     from rthm.rig.emulated import EmulatedRig
     from rthm.rig.hardware import HardwareConfig, SerialBackend
 
     config = Config()
     config = dataclasses.replace(config, rig=dataclasses.replace(config.rig,
                                                                  motor_dead_time=dead))
-    T, duration, amplitude = 0.02, 9.0, 0.3
+    T, duration, amplitude = 0.02, EXPERIMENT, 0.3
     est = ActuatorDelayEstimator(initial=0.046)
     commands: list[tuple[float, float]] = []
-    with realtime(QUALITY_PRIORITY), EmulatedRig(
-            config, HardwareConfig(motor_baudrate=baud), seed=4, line_time=True,
-            attached=False, truth_every=1) as rig:
+    with EmulatedRig(config, HardwareConfig(motor_baudrate=baud), seed=4, line_time=True,
+                     attached=False, truth_every=1) as rig:
         backend = SerialBackend(rig.hardware, clock=lambda m: m)
         backend.configure()
         try:
@@ -319,15 +297,46 @@ def test_on_the_emulated_hardware_the_estimate_is_within_2_ms_of_the_truth(
         finally:
             backend.close()
         truth = np.array([(row[5], row[3]) for row in rig.truth])
-    # ~1 in 7 ms between the batches where the line has room, none at 9600
-    assert (lone > duration / 0.02) if assert_lone_positions else lone == 0, lone
     tc = np.array(commands)
     keep = (truth[:, 0] > start + 4.0) & (truth[:, 0] < tc[-1, 0])
     phase_cmd = sine_phase(tc[:, 0] - start, tc[:, 1])
     phase_motor = sine_phase(truth[keep, 0] - start, truth[keep, 1])
-    true_delay = ((phase_cmd - phase_motor) % (2 * math.pi)) / W
+    return {"estimate": est.state.delay, "truth": ((phase_cmd - phase_motor) % (2 * math.pi)) / W,
+            "valid": est.state.valid, "correlation": est.state.correlation, "lone": lone}
+
+
+EXPERIMENT = 9.0  # s of the emulated-hardware experiment
+
+
+@pytest.mark.zenoh
+@pytest.mark.xdist_group("quality")  # test_distributed.QUALITY: it judges timing
+@pytest.mark.parametrize(("baud", "dead"), [
+    (9600, 0.010), (9600, 0.019), (9600, 0.030), (57600, 0.019), (115200, 0.010),
+    (115200, 0.019), (115200, 0.030)])
+def test_on_the_emulated_hardware_the_estimate_is_within_2_ms_of_the_truth(
+        baud: int, dead: float, request: pytest.FixtureRequest) -> None:
+    """:func:`emulated_experiment`, in a process of its own at QUALITY_PRIORITY (the driver and
+    the emulator keep their real time whatever runs beside them; inside pytest's worker they
+    would share its interpreter lock with threads of normal priority)."""
+    if baud == 9600 and dead == 0.030:
+        request.applymarker(SYNCHRONOUS)
+    code = ("import json, sys; sys.path.insert(0, sys.argv[1]); import test_actuator_delay as t; "
+            "print(json.dumps(t.emulated_experiment(int(sys.argv[2]), float(sys.argv[3]))))")
+    done = subprocess.run(
+        [sys.executable, "-c", code, str(Path(__file__).parent), str(baud), repr(dead)],
+        capture_output=True, text=True, timeout=120,
+        preexec_fn=(lambda: os.sched_setscheduler(0, os.SCHED_FIFO,
+                                                  os.sched_param(QUALITY_PRIORITY)))
+        if QUALITY_PRIORITY else None)
+    assert done.returncode == 0, done.stderr[-3000:]
+    r = json.loads(done.stdout.strip().splitlines()[-1])
     print(f"\n{baud} baud, dead time {1e3 * dead:.0f} ms: estimate "
-          f"{1e3 * est.state.delay:.1f} ms, truth {1e3 * true_delay:.1f} ms "
-          f"({est.state.valid} windows, correlation {est.state.correlation:.4f})")
-    assert est.state.valid >= 3
-    assert est.state.delay == pytest.approx(true_delay, abs=0.002)
+          f"{1e3 * r['estimate']:.1f} ms, truth {1e3 * r['truth']:.1f} ms "
+          f"({r['valid']} windows, correlation {r['correlation']:.4f})")
+    # ~1 in 7 ms between the batches where the line has room, none at 9600
+    if baud >= 57600:  # the backend's own POS between the targets
+        assert r["lone"] > EXPERIMENT / 0.02, r["lone"]
+    else:
+        assert r["lone"] == 0, r["lone"]
+    assert r["valid"] >= 3
+    assert r["estimate"] == pytest.approx(r["truth"], abs=0.002)
