@@ -21,16 +21,19 @@ demo-mil: $(BIN)/.installed
 	$(BIN)/rthm run hybrid_case1 --out runs/hybrid_case1_mil
 
 # The multi-process tests (marker zenoh) run on wall-clock time: they run after the CPU-bound
-# rest, three at a time (a launch's loop takes about a fifth of the two cores; they check
-# behaviour with generous bounds, and tests that share one run stay together: xdist_group);
-# those whose bounds are on timing (marker alone) run last, one at a time.
+# rest, three at a time where SCHED_FIFO is granted (a launch's loop takes about a fifth of the
+# two cores and runs at real-time priority; tests that share one run or judge the loop's
+# quality stay together: xdist_group), else one at a time; those whose bounds are on timing
+# (marker alone) run last, one at a time.
 test: $(BIN)/.installed
 	$(BIN)/ruff check .
 	$(BIN)/mypy
 	$(BIN)/python -m pytest -q -n 2 -m "not zenoh and not bench" --durations=10; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no tests: treating as a failure"; exit 1; fi; \
 	[ $$rc -eq 0 ] || exit $$rc; \
-	$(BIN)/python -m pytest -q -n 3 --dist loadgroup -m "zenoh and not alone and not bench" \
+	n=$$($(BIN)/python -c "from rthm.tools.bench_latency import fifo_allowed; \
+	  print(3 if fifo_allowed(45) else 1)"); \
+	$(BIN)/python -m pytest -q -n $$n --dist loadgroup -m "zenoh and not alone and not bench" \
 	  --durations=20; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no zenoh tests: treating as a failure"; exit 1; fi; \
 	[ $$rc -eq 0 ] || exit $$rc; \

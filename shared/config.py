@@ -363,7 +363,11 @@ def _coerce(key: str, value: Any, f: dataclasses.Field[Any]) -> Any:
     if kind == "float":
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(f"{key} must be a number (got {value!r})")
-        value = float(value)
+        try:
+            value = float(value)
+        except OverflowError:  # an integer beyond any float
+            raise ConfigError(f"{key} must be finite (got an integer of {len(str(value))} "
+                              "digits)") from None
         if not math.isfinite(value):
             raise ConfigError(f"{key} must be finite (got {value!r})")
         return value

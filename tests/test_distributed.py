@@ -29,7 +29,7 @@ from rthm.transport.bus import read_epoch
 ROOT = Path(__file__).resolve().parents[1]
 RTHM = [sys.executable, "-m", "rthm.cli"]
 pytestmark = [pytest.mark.zenoh]
-LOOP_PRIORITY = 20 if fifo_allowed(40) else 0
+LOOP_PRIORITY = 20 if fifo_allowed(45) else 0  # 45: the emulated hardware of a QUALITY run
 """The loop's services at SCHED_FIFO where the system grants it (root, CAP_SYS_NICE), as on a
 rig host: `make test` runs launches side by side, and the tests beside one must not disturb the
 loop it checks."""

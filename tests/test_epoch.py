@@ -48,7 +48,9 @@ def test_the_epoch_file_is_written_whole_and_read_only_for_its_run(tmp_path: Pat
     assert read_epoch(path, "r2") is None  # another run's
     assert not (tmp_path / "epoch.json.tmp").exists()
     for bad in ("", "{", '{"epoch": "soon", "run": "r1"}', '{"epoch": 1.0}',
-                '{"epoch": NaN, "run": "r1"}', '{"epoch": -3.0, "run": "r1"}', "[1, 2]"):
+                '{"epoch": NaN, "run": "r1"}', '{"epoch": -3.0, "run": "r1"}', "[1, 2]",
+                '{"epoch": true, "run": "r1"}', '{"epoch": "5", "run": "r1"}',
+                '{"epoch": 1' + "0" * 400 + ', "run": "r1"}', '{"epoch": 5.0, "run": 1}'):
         path.write_text(bad)
         assert read_epoch(path, "r1") is None, bad
 

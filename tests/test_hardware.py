@@ -217,7 +217,8 @@ def test_fault_schedule_parsing() -> None:
     assert Fault.parse("motor-silent@3.5") == Fault("motor-silent", 3.5)
     assert Fault.parse("motor-silent@+3.5") == Fault("motor-silent", 3.5, after_enable=True)
     for bad in ("motor-silent", "melt@1", "sensor-stall@-1", "sensor-stall@soon",
-                "sensor-stall@+-1", "sensor-stall@+", "sensor-stall@+inf"):
+                "sensor-stall@+-1", "sensor-stall@+", "sensor-stall@+inf", "sensor-stall@++3",
+                "sensor-stall@ +3", "sensor-stall@nan"):
         with pytest.raises(ValueError, match="--fault"):
             Fault.parse(bad)
 
@@ -242,6 +243,21 @@ def test_a_fault_counted_from_the_enable_waits_for_it() -> None:
     assert [kind for _, kind in rig.applied] == ["sensor-stall", "sensor-corrupt"]
     at, _ = rig.applied[1]  # recorded when the burst ended
     assert rig.enabled_at > 0.8 and 0.35 <= at - rig.enabled_at < 0.5
+
+
+def test_overlapping_corruption_bursts_end_clean() -> None:
+    """Two sensor-corrupt bursts that overlap: the front-end is clean once the later ends
+    (the second must not restore the first's corruption)."""
+    faults = (Fault("sensor-corrupt", 0.1), Fault("sensor-corrupt", 0.2))
+    with EmulatedRig(Config(), HardwareConfig(motor_baudrate=115200), faults=faults,
+                     burst=0.3) as rig:
+        time.sleep(0.25)
+        assert rig.frontend.injector.faults.corrupt == 1.0  # both under way
+        deadline = time.monotonic() + 2.0
+        while len(rig.applied) < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert len(rig.applied) == 2
+        assert rig.frontend.injector.faults.corrupt == 0.0
 
 
 def test_the_cause_a_dying_service_names_is_its_error_not_a_later_warning() -> None:

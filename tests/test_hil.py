@@ -26,11 +26,12 @@ from rthm.runtime import mil
 
 ROOT = Path(__file__).resolve().parents[1]
 RTHM = [sys.executable, "-m", "rthm.cli"]
+pytestmark = [pytest.mark.zenoh]
 # the fault launches one at a time (a launch on emulated hardware ticks at 1 kHz on both sides
 # of the serial lines: two at once would share the two cores with each other), beside the
 # other launches; the one that judges the loop's quality is one of the QUALITY tests, at
-# QUALITY_PRIORITY (the test's own mark wins over the module's)
-pytestmark = [pytest.mark.zenoh, pytest.mark.xdist_group("hil")]
+# QUALITY_PRIORITY (one group mark a test: pytest-xdist joins two into a third group)
+HIL = pytest.mark.xdist_group("hil")
 STARTUP = 30.0  # s: the longest wait; the test starts 3 s after the services are up
 
 
@@ -184,6 +185,7 @@ def fault_run(tmp: Path, fault: str, at_rig_time: float = 5.0) -> dict[str, obje
     return {"run": run, "out": tmp / "run", "emulator": emulator_err}
 
 
+@HIL
 @pytest.mark.parametrize(("fault", "cause"), [
     ("motor-unplug", "MCBL 3006 S port"),
     ("motor-silent", "no answer"),

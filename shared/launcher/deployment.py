@@ -22,6 +22,7 @@ See docs/deploy.md for the layouts and docs/configuration.md for every key.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import re
 from dataclasses import dataclass, field
@@ -177,18 +178,32 @@ def load_deployment(path: Path, hardware: dict[str, Any] | None = None) -> Deplo
         if top not in (*TABLES, "hosts", "settings", "hardware"):
             raise ConfigError(f"{path}: unknown table [{top}] (known: deployment, zenoh, "
                               "hosts, settings, hardware, security)")
-    dep = section_from_dict("deployment", DeploymentTable, data.get("deployment", {}))
-    z = section_from_dict("zenoh", TopologyTable, data.get("zenoh", {}))
+    def checked(name: str, cls: type, value: Any) -> Any:
+        """One table through the schema; its error names the file and the table's keys."""
+        try:
+            return section_from_dict(name, cls, value)
+        except ConfigError as exc:
+            keys = ", ".join(f.name for f in dataclasses.fields(cls))
+            raise ConfigError(f"{path}: {exc} (the keys of [{name}]: {keys})") from None
+
+    dep = checked("deployment", DeploymentTable, data.get("deployment", {}))
+    z = checked("zenoh", TopologyTable, data.get("zenoh", {}))
+    if "orchestrator" in data.get("deployment", {}) and not dep.orchestrator:
+        raise ConfigError(f"{path}: deployment.orchestrator must name a host (leave it out for "
+                          "the first)")
     if not _NAME.fullmatch(dep.rig):
         raise ConfigError(f"deployment.rig must be a plain name (letters, digits, _ and -; it "
                           f"is part of every key expression) (got {dep.rig!r})")
     if not isinstance(data.get("hosts", {}), dict):
         raise ConfigError(f"{path}: hosts must be tables [hosts.NAME]")
     hosts: dict[str, Host] = {}
-    for name, table in data.get("hosts", {}).items():
+    for name, entry in data.get("hosts", {}).items():
         if not _NAME.fullmatch(name):
             raise ConfigError(f"{path}: host name {name!r} must be a plain name")
-        h = section_from_dict(f"hosts.{name}", HostTable, table)
+        h = checked(f"hosts.{name}", HostTable, entry)
+        if isinstance(entry, dict) and "connect" in entry and not h.connect:
+            raise ConfigError(f"{path}: hosts.{name}.connect must be an endpoint such as "
+                              "\"tcp/127.0.0.1:7448\" (leave it out for the hub)")
         if not _is_endpoint(h.listen):
             raise ConfigError(f"hosts.{name}.listen must be an endpoint string such as "
                               f"\"tcp/127.0.0.1:0\" (got {h.listen!r})")
@@ -235,7 +250,7 @@ def load_deployment(path: Path, hardware: dict[str, Any] | None = None) -> Deplo
             require_ports(hardware_config)
     certs, acl = None, True
     if "security" in data:
-        sec = section_from_dict("security", SecurityTable, data["security"])
+        sec = checked("security", SecurityTable, data["security"])
         if not sec.certs:
             raise ConfigError("security.certs must be the folder `rthm certs` wrote")
         certs, acl = (path.parent / sec.certs).resolve(), sec.acl

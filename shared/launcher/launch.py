@@ -57,8 +57,9 @@ from rthm.transport.security import access_policy, check_folder
 CONFIG_WAIT = 5.0  # s a service may take to answer its configuration query, token seen
 CAUSE_WAIT = 2.0  # s the launcher waits, after the actuation went safe, for a dying service
 PREROLL = 3.0
-"""s from the epoch's choice (every service up) to rig time 0: the services of the rig host
-set up in the first 2 s (arm at rig time -1 s), then the loop runs a second before the start."""
+"""s from the epoch's choice (every service up) to rig time 0 on the virtual rig: the services
+of the rig host set up in the first 2 s (arm at rig time -1 s), then the loop runs a second
+before the start; hardware adds its answer timeouts (:meth:`Launcher.preroll`)."""
 ARM_AT = -1.0  # rig time of the arm [s]
 
 
@@ -376,9 +377,9 @@ class Launcher:
                     f"rthm/{self.dep.rig}/{LAUNCHER_TOKEN}/{self.dep.orchestrator}",
                     self._on_orchestrator, history=True)
             # the rig clock's epoch is chosen once every service is up (_orchestrate); until
-            # then rig time counts to the latest it can be
+            # then there is no rig time (-inf: before anything of the test)
             self.spawned = time.monotonic()
-            self.epoch = self.spawned + self.startup + PREROLL
+            self.epoch = math.inf
             epoch_file = ""
             if self.orchestrating:  # this host's services wait for it before their set-up
                 self.epoch_file.unlink(missing_ok=True)
@@ -414,7 +415,8 @@ class Launcher:
                 code = self._orchestrate(control, duration) if self.orchestrating \
                     else self._follow()
             except Interrupted as exc:
-                if self.orchestrating and self.problem is None:
+                if self.orchestrating and self.problem is None and self.epoch < math.inf:
+                    # before the epoch the test has not begun: nothing to report
                     self.problem = f"interrupted by {exc} at the launcher"
                     self.ended_at = self.rig_time()
                 raise
@@ -423,7 +425,7 @@ class Launcher:
                 if self.orchestrating and code != 0:
                     # on every way out but a normal stop, every host's actuation goes safe
                     try:
-                        self._control(control, "estop", self.rig_time())
+                        self._control(control, "estop", max(self.rig_time(), -1e6))
                     except Exception:  # the session may be gone; the local SIGTERMs remain
                         pass
                 # the actuation first, given its stop time to hold and disable, then the rest
@@ -486,8 +488,16 @@ class Launcher:
         return self.out / "services" / "epoch.json"
 
     def rig_time(self) -> float:
-        """The rig clock (before the epoch is chosen: counting to the latest it can be)."""
+        """The rig clock (-inf before the epoch is chosen)."""
         return time.monotonic() - self.epoch
+
+    def preroll(self) -> float:
+        """s from the epoch's choice to rig time 0: :data:`PREROLL`, and on hardware the
+        longest its set-up may wait for answers (connect, baud change, a retry)."""
+        hw = self.dep.hardware
+        if hw.backend == "virtual":
+            return PREROLL
+        return PREROLL + 6 * hw.motor_timeout + 2 * hw.sensor_timeout
 
     def _wait_ready(self) -> str | None:
         """Every service set up (its status says ``ready``) before the arm, else the first that
@@ -498,16 +508,28 @@ class Launcher:
             if dead:
                 return dead
             try:
-                if status_of(self.session, self.dep.rig, waiting[0], timeout=0.5).get("ready"):
-                    waiting.pop(0)
-                    continue
+                status = status_of(self.session, self.dep.rig, waiting[0], timeout=0.5)
             except TimeoutError:
-                pass
+                status = {}
+            if status.get("ready") is True:
+                theirs = status.get("epoch")
+                if waiting[0] in self.local and theirs != self.epoch:
+                    # a file someone else wrote into services/ before ours: never run on it
+                    return (f"service {waiting[0]} took the epoch {theirs!r}, not this "
+                            f"launcher's {self.epoch!r}")
+                waiting.pop(0)
+                continue
             if self.rig_time() > ARM_AT:
                 return (f"service {waiting[0]} had not finished its set-up at rig time "
-                        f"{ARM_AT:g} s ({PREROLL + ARM_AT:g} s after the epoch was given)")
+                        f"{ARM_AT:g} s ({self.preroll() + ARM_AT:g} s after the epoch was "
+                        "given)")
             time.sleep(0.02)
         return None
+
+    @property
+    def local(self) -> set[str]:
+        """The services of this host's processes."""
+        return {s for key in self.procs for s in key.split("+")}
 
     def _orchestrate(self, control: Any, duration: float) -> int:
         clock = self.rig_time
@@ -515,16 +537,19 @@ class Launcher:
         if problem:
             print(f"rthm launch: {problem}", file=sys.stderr)
             return 1
-        self.epoch = time.monotonic() + PREROLL
+        preroll = self.preroll()
+        up = time.monotonic() - self.spawned
+        self.epoch = time.monotonic() + preroll
         write_epoch(self.epoch_file, self.epoch, self.run_id)
-        print(f"rthm launch: every service is up after {self.epoch - PREROLL - self.spawned:.1f}"
-              f" s; the test starts in {PREROLL:g} s", file=sys.stderr, flush=True)
+        print(f"rthm launch: every service is up after {up:.1f} s; the test starts in "
+              f"{preroll:g} s", file=sys.stderr, flush=True)
         problem = self._wait_ready()
+        while problem is None and clock() < ARM_AT:
+            problem = self._dead()
+            time.sleep(0.01)
         if problem:  # before the start: nothing to report
             print(f"rthm launch: {problem}", file=sys.stderr)
             return 1
-        while clock() < ARM_AT:
-            time.sleep(0.01)
         self._control(control, "arm", clock())
         while clock() < 0.0:
             time.sleep(0.001)
@@ -799,10 +824,18 @@ def _first_difference(a: Any, b: Any, key: str = "") -> tuple[str, Any, Any] | N
     return None if a == b else (key, a, b)
 
 
-def _query(session: Any, key: str, what: str, timeout: float) -> dict[str, Any]:
+def _query(session: Any, key: str, what: str, timeout: float,
+           service: str | None = None) -> dict[str, Any]:
+    """The first reply on ``key`` that is a map from ``service`` (a foreign or garbled reply
+    counts as none); TimeoutError without one."""
     for reply in session.get(key, timeout=timeout):
-        if reply.ok is not None:
-            body: dict[str, Any] = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
+        if reply.ok is None:
+            continue
+        try:
+            body = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
+        except (ValueError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError):
+            continue
+        if isinstance(body, dict) and (service is None or body.get("service") == service):
             return body
     raise TimeoutError(f"no {what}")
 
@@ -810,13 +843,13 @@ def _query(session: Any, key: str, what: str, timeout: float) -> dict[str, Any]:
 def config_of(session: Any, rig: str, service: str, timeout: float = 1.0) -> dict[str, Any]:
     """Query one service's configuration: {"service", "settings", "config"}."""
     return _query(session, f"rthm/{rig}/{messages.CONFIG_PREFIX}/{service}",
-                  f"configuration from {service}", timeout)
+                  f"configuration from {service}", timeout, service)
 
 
 def status_of(session: Any, rig: str, service: str, timeout: float = 1.0) -> dict[str, Any]:
     """Query one service's status (a msgpack map)."""
     return _query(session, f"rthm/{rig}/{messages.STATUS_PREFIX}/{service}",
-                  f"status from {service}", timeout)
+                  f"status from {service}", timeout, service)
 
 
 __all__ = ["Launcher", "cmd_launch", "config_of", "status_of"]

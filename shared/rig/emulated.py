@@ -121,8 +121,11 @@ class Fault:
             raise ValueError(f"--fault must be KIND@SECONDS or KIND@+SECONDS with KIND one of "
                              f"{', '.join(FAULT_KINDS)} (got {text!r})")
         after_enable = at.startswith("+")
+        number = at[1:] if after_enable else at
         try:
-            seconds = float(at[1:] if after_enable else at)
+            if not number[:1].isdigit():  # "+-1", "++1", " +1": not a time this takes
+                raise ValueError
+            seconds = float(number)
         except ValueError:
             raise ValueError(f"--fault {text!r}: {at!r} is not a number of seconds") from None
         if not (math.isfinite(seconds) and seconds >= 0.0):
@@ -195,6 +198,9 @@ class EmulatedRig:
         self.applied: list[tuple[float, str]] = []
         self._stop = threading.Event()
         self._schedulers: list[threading.Thread] = []
+        self._burst_lock = threading.Lock()
+        self._bursts = 0  # sensor-corrupt bursts under way
+        self._before_burst = Faults()
         self._started = math.nan
 
     def __enter__(self) -> EmulatedRig:
@@ -240,11 +246,18 @@ class EmulatedRig:
             self.frontend.paused = True
         elif kind == "sensor-corrupt":
             injector = self.frontend.injector
-            before = injector.faults
-            injector.faults = Faults(corrupt=1.0)
-            if self._stop.wait(self.burst):
+            with self._burst_lock:  # bursts may overlap: the last to end restores the first's
+                if self._bursts == 0:
+                    self._before_burst = injector.faults
+                self._bursts += 1
+                injector.faults = Faults(corrupt=1.0)
+            stopped = self._stop.wait(self.burst)
+            with self._burst_lock:
+                self._bursts -= 1
+                if self._bursts == 0:
+                    injector.faults = self._before_burst
+            if stopped:
                 return
-            injector.faults = before
         else:
             raise ValueError(f"unknown fault {kind!r}")
         self.applied.append((self.elapsed, kind))

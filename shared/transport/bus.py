@@ -151,6 +151,7 @@ def settings_from_dict(data: dict[str, Any]) -> ServiceSettings:
     _check(all(tls) or not any(tls),
            "zenoh.tls_ca, tls_cert and tls_key go together (mutual TLS)")
     service = data.get("service", {})
+    _check(isinstance(service, dict), f"[service] must be a table (got {service!r})")
     for key in ("zenoh", "hardware"):  # tables of their own, not keys of [service]
         _check(key not in service, f"unknown key service.{key} (it is a table: [{key}])")
     s = section_from_dict("service", ServiceSettings, service)
@@ -186,11 +187,10 @@ def read_epoch(path: Path, run: str) -> float | None:
     finite CLOCK_MONOTONIC time; else None."""
     try:
         data = json.loads(path.read_text())
-        epoch = float(data["epoch"])
-        theirs = str(data["run"])
+        epoch, theirs = data["epoch"], data["run"]
     except (OSError, ValueError, TypeError, KeyError):
         return None
-    if run and theirs != run:
+    if not isinstance(epoch, float) or not isinstance(theirs, str) or (run and theirs != run):
         return None
     return epoch if math.isfinite(epoch) and epoch > 0.0 else None
 
@@ -378,7 +378,7 @@ class Service:
     def _status_payload(self) -> bytes:
         body: dict[str, Any] = {
             "service": self.name, "state": self.state, "ready": self.ready.is_set(),
-            "pid": os.getpid(),
+            "epoch": self.settings.epoch, "pid": os.getpid(),
             "uptime": time.monotonic() - self.started_at, "counters": dict(self.counters),
             "inboxes": {k: v.counters() for k, v in self.inboxes.items()},
             "control": self.control.counters(), "stopped_by": self.stopped_by,
