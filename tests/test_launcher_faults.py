@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 from test_distributed import free_port, loop_priority, service_pid, wait_for_rig_time
 
-from rthm.transport.bus import SHUTDOWN_MARGIN, ServiceSettings
+from rthm.transport.bus import SHUTDOWN_MARGIN, ServiceSettings, read_epoch
 
 RTHM = [sys.executable, "-m", "rthm.cli"]
 SERVICES = ("rig", "sensing", "estimation", "substructure", "actuation", "logger")
@@ -119,6 +119,9 @@ def test_repeated_signals_never_cut_the_clean_up_short(
         assert second.returncode == 2
         assert "in use by another launch" in second.stderr
         assert not (out / "log.previous").exists() and any((out / "log").glob("*.mcap"))
+        epoch = read_epoch(out / "services" / "epoch.json", "")
+        assert epoch is not None
+        interrupted_at = time.monotonic() - epoch  # rig time of the first signal
         for signum in sequence:
             proc.send_signal(signum)
             time.sleep(0.15)
@@ -142,7 +145,8 @@ def test_repeated_signals_never_cut_the_clean_up_short(
 
     kpis = json.loads((out / "kpis.json").read_text())
     assert "interrupted by SIGINT" in kpis["ended"]["cause"]
-    assert 3.5 < kpis["ended"]["t"] < 10.0
+    # the report ends where the first signal came (the refused second launch took its time)
+    assert interrupted_at - 0.05 < kpis["ended"]["t"] < interrupted_at + 1.0
     del took
 
 
