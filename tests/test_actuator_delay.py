@@ -309,7 +309,7 @@ EXPERIMENT = 9.0  # s of the emulated-hardware experiment
 
 
 @pytest.mark.zenoh
-@pytest.mark.xdist_group("quality")  # test_distributed.QUALITY: it judges timing
+@pytest.mark.alone  # over pseudo-terminals: see tests/test_hil.py
 @pytest.mark.parametrize(("baud", "dead"), [
     (9600, 0.010), (9600, 0.019), (9600, 0.030), (57600, 0.019), (115200, 0.010),
     (115200, 0.019), (115200, 0.030)])

@@ -26,11 +26,11 @@ from rthm.runtime import mil
 
 ROOT = Path(__file__).resolve().parents[1]
 RTHM = [sys.executable, "-m", "rthm.cli"]
-pytestmark = [pytest.mark.zenoh]
-# the fault launches one at a time (a launch on emulated hardware ticks at 1 kHz on both sides
-# of the serial lines: two at once would share the two cores with each other), beside the
-# other launches; the one that judges the loop's quality is one of the QUALITY tests, at
-# QUALITY_PRIORITY (one group mark a test: pytest-xdist joins two into a third group)
+# alone, after the rest: the emulated serial lines are pseudo-terminals, whose bytes the kernel
+# moves in worker threads of normal priority. Beside other launches (three at a time) their
+# delay grew by tens of ms whatever the priority of the emulator and the services: a timeout
+# named another cause than the fault, a delay came out 5 ms long.
+pytestmark = [pytest.mark.zenoh, pytest.mark.alone]
 HIL = pytest.mark.xdist_group("hil")
 STARTUP = 30.0  # s: the longest wait; the test starts 3 s after the services are up
 
