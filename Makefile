@@ -33,7 +33,7 @@ test: $(BIN)/.installed
 	[ $$rc -eq 0 ] || exit $$rc; \
 	n=$$($(BIN)/python -c "from rthm.tools.bench_latency import fifo_allowed; \
 	  print(3 if fifo_allowed(45) else 1)"); \
-	$(BIN)/python -m pytest -q -n $$n --dist loadgroup -m "zenoh and not alone and not bench" \
+	$(BIN)/python -m pytest -q -n $$n -m "zenoh and not alone and not bench" \
 	  --durations=20; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no zenoh tests: treating as a failure"; exit 1; fi; \
 	[ $$rc -eq 0 ] || exit $$rc; \

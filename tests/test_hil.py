@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_distributed import LOOP_PRIORITY, QUALITY, QUALITY_PRIORITY, loop_priority
+from test_distributed import LOOP_PRIORITY, QUALITY_PRIORITY, loop_priority
 
 from rthm.blocks import kpis
 from rthm.cases import resolve
@@ -31,8 +31,7 @@ RTHM = [sys.executable, "-m", "rthm.cli"]
 # delay grew by tens of ms whatever the priority of the emulator and the services: a timeout
 # named another cause than the fault, a delay came out 5 ms long.
 pytestmark = [pytest.mark.zenoh, pytest.mark.alone]
-HIL = pytest.mark.xdist_group("hil")
-STARTUP = 30.0  # s: the longest wait; the test starts 3 s after the services are up
+STARTUP = 30.0  # s: the longest wait for the services (the test starts once they are up)
 
 
 def free_port() -> int:
@@ -121,7 +120,6 @@ def test_only_the_hardware_table_differs_from_the_virtual_deployment(tmp_path: P
     assert load_deployment(ROOT / "deploy" / "local.toml").hardware.backend == "virtual"
 
 
-@QUALITY
 def test_case_one_runs_on_emulated_hardware(hil_run: dict[str, object]) -> None:
     run = hil_run["run"]
     assert isinstance(run, subprocess.CompletedProcess)
@@ -147,7 +145,6 @@ def test_case_one_runs_on_emulated_hardware(hil_run: dict[str, object]) -> None:
     assert "Traceback" not in rig_log, rig_log
 
 
-@QUALITY
 def test_hil_agrees_with_mil_at_the_measured_delays(hil_run: dict[str, object]) -> None:
     """Acceptance 1: MIL on the same rig parameters, with the loop latency and the command
     delay the run measured, gives the same physical mass motion (x_P NRMSE < 5 %)."""
@@ -185,7 +182,6 @@ def fault_run(tmp: Path, fault: str, at_rig_time: float = 5.0) -> dict[str, obje
     return {"run": run, "out": tmp / "run", "emulator": emulator_err}
 
 
-@HIL
 @pytest.mark.parametrize(("fault", "cause"), [
     ("motor-unplug", "MCBL 3006 S port"),
     ("motor-silent", "no answer"),

@@ -315,8 +315,8 @@ class Launcher:
         for name, p in self.procs.items():
             if p.poll() is not None and name not in self.finished_ok:
                 return f"service {name} exited with code {p.returncode}: {self._log_tail(name)}"
+        local = self.local
         with self._lock:
-            local = {s for key in self.procs for s in key.split("+")}
             remote_lost = [n for n in self.lost if n not in local]
         if remote_lost:
             return f"service {remote_lost[0]} disappeared (liveliness token lost)"

@@ -193,7 +193,7 @@ class EmulatedRig:
         self.frontend = FrontEndEmulator(sample, rate=rate, seed=seed)
         self.hardware = dataclasses.replace(hardware, motor_port="",
                                             sensor_port=self.frontend.path)
-        self.faults = tuple(sorted(faults, key=lambda f: (f.after_enable, f.at)))
+        self.faults = faults  # each waits in a thread of its own
         self.burst = burst
         self.applied: list[tuple[float, str]] = []
         self._stop = threading.Event()
