@@ -23,8 +23,9 @@ demo-mil: $(BIN)/.installed
 # The multi-process tests (marker zenoh) run on wall-clock time: they run after the CPU-bound
 # rest, three at a time where SCHED_FIFO is granted (a launch's loop takes about a fifth of the
 # two cores and runs at real-time priority; tests that share one run or judge the loop's
-# quality stay together: xdist_group), else one at a time; those whose bounds are on timing
-# (marker alone) run last, one at a time.
+# quality stay together: xdist_group), else one at a time; the launches over the emulator's
+# pseudo-terminals (marker pty) then run two at a time, and those whose bounds are on timing
+# (marker alone) last, one at a time.
 test: $(BIN)/.installed
 	$(BIN)/ruff check .
 	$(BIN)/mypy
@@ -33,9 +34,13 @@ test: $(BIN)/.installed
 	[ $$rc -eq 0 ] || exit $$rc; \
 	n=$$($(BIN)/python -c "from rthm.tools.bench_latency import fifo_allowed; \
 	  print(3 if fifo_allowed(45) else 1)"); \
-	$(BIN)/python -m pytest -q -n $$n -m "zenoh and not alone and not bench" \
+	$(BIN)/python -m pytest -q -n $$n -m "zenoh and not pty and not alone and not bench" \
 	  --durations=20; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no zenoh tests: treating as a failure"; exit 1; fi; \
+	[ $$rc -eq 0 ] || exit $$rc; \
+	$(BIN)/python -m pytest -q -n $$(( n > 1 ? 2 : 1 )) -m "zenoh and pty and not alone and not bench" \
+	  --durations=10; rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "pytest collected no pty tests: treating as a failure"; exit 1; fi; \
 	[ $$rc -eq 0 ] || exit $$rc; \
 	$(BIN)/python -m pytest -q -m "zenoh and alone and not bench" --durations=10; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no timing tests: treating as a failure"; exit 1; fi; \

@@ -201,7 +201,7 @@ def test_killing_the_substructure_drives_actuation_safe(tmp_path: Path) -> None:
     out = tmp_path / "run"
     proc = launch(tmp_path, free_port(), out, 30.0)
     try:
-        wait_for_rig_time(out, 8.0)
+        wait_for_rig_time(out, 4.0)
         pid = service_pid("substructure", out)
         assert pid is not None
         os.kill(pid, signal.SIGKILL)
@@ -242,7 +242,7 @@ def test_killing_the_logger_leaves_a_recoverable_file(tmp_path: Path) -> None:
     out = tmp_path / "run"
     proc = launch(tmp_path, free_port(), out, 30.0)
     try:
-        wait_for_rig_time(out, 6.0)
+        wait_for_rig_time(out, 4.0)
         pid = service_pid("logger", out)
         assert pid is not None
         os.kill(pid, signal.SIGKILL)
@@ -340,7 +340,7 @@ def test_a_hung_substructure_trips_the_staleness_limit(tmp_path: Path) -> None:
     proc = launch(tmp_path, free_port(), out, 30.0)
     pid = None
     try:
-        wait_for_rig_time(out, 8.0)
+        wait_for_rig_time(out, 4.0)
         pid = service_pid("substructure", out)
         assert pid is not None
         os.kill(pid, signal.SIGSTOP)
@@ -356,10 +356,13 @@ def test_a_hung_substructure_trips_the_staleness_limit(tmp_path: Path) -> None:
     assert proc.returncode != 0
     assert "stale force reference" in stderr
     streams, _ = read_valid(sorted((out / "log").glob("run_*.mcap")))
-    last_ref = float(np.max(streams["force_ref"]["t"]))
     cmds = streams["motor_cmd"]
     first_safe = int(np.argmax(cmds["state"] == "safe"))
     assert cmds["state"][first_safe] == "safe"
+    # the launcher's SIGTERM comes with a SIGCONT (a stopped process ends by its own
+    # handler), so the substructure may finish the step it was stopped in, long after
+    refs = np.asarray(streams["force_ref"]["t"], dtype=float)
+    last_ref = float(np.max(refs[refs <= cmds["t"][first_safe]]))
     staleness, period = ServiceSettings().staleness, 0.02
     delay = cmds["t"][first_safe] - last_ref
     print(f"hung substructure: safe {1e3 * delay:.0f} ms after the last reference "

@@ -26,11 +26,16 @@ from rthm.runtime import mil
 
 ROOT = Path(__file__).resolve().parents[1]
 RTHM = [sys.executable, "-m", "rthm.cli"]
-# alone, after the rest: the emulated serial lines are pseudo-terminals, whose bytes the kernel
-# moves in worker threads of normal priority. Beside other launches (three at a time) their
-# delay grew by tens of ms whatever the priority of the emulator and the services: a timeout
-# named another cause than the fault, a delay came out 5 ms long.
-pytestmark = [pytest.mark.zenoh, pytest.mark.alone]
+# after the three-at-a-time phase, two at a time (marker pty): the emulated serial lines are
+# pseudo-terminals, whose bytes the kernel moves in worker threads of normal priority. Beside
+# three other launches their delay grew by tens of ms whatever the priority of the emulator and
+# the services: a timeout named another cause than the fault. Two launches side by side name
+# every fault and agree with MIL as one does; the actuator-delay estimates against the
+# emulator's truth (tests/test_actuator_delay.py) do not (the truth came out 2-4 ms long) and
+# run alone.
+pytestmark = [pytest.mark.zenoh, pytest.mark.pty]
+# the tests that share the module's one Case I run: one worker, one run
+CASE_ONE = pytest.mark.xdist_group("hil-case-one")
 STARTUP = 30.0  # s: the longest wait for the services (the test starts once they are up)
 
 
@@ -120,6 +125,7 @@ def test_only_the_hardware_table_differs_from_the_virtual_deployment(tmp_path: P
     assert load_deployment(ROOT / "deploy" / "local.toml").hardware.backend == "virtual"
 
 
+@CASE_ONE
 def test_case_one_runs_on_emulated_hardware(hil_run: dict[str, object]) -> None:
     run = hil_run["run"]
     assert isinstance(run, subprocess.CompletedProcess)
@@ -145,6 +151,7 @@ def test_case_one_runs_on_emulated_hardware(hil_run: dict[str, object]) -> None:
     assert "Traceback" not in rig_log, rig_log
 
 
+@CASE_ONE
 def test_hil_agrees_with_mil_at_the_measured_delays(hil_run: dict[str, object]) -> None:
     """Acceptance 1: MIL on the same rig parameters, with the loop latency and the command
     delay the run measured, gives the same physical mass motion (x_P NRMSE < 5 %)."""
@@ -171,7 +178,7 @@ def test_hil_agrees_with_mil_at_the_measured_delays(hil_run: dict[str, object]) 
     assert vs_est < 0.05
 
 
-def fault_run(tmp: Path, fault: str, at_rig_time: float = 5.0) -> dict[str, object]:
+def fault_run(tmp: Path, fault: str, at_rig_time: float = 3.0) -> dict[str, object]:
     """A Case I launch on emulated hardware with ``fault`` injected about ``at_rig_time``
     seconds into the test (the drive is enabled at the arm, rig time -1 s)."""
     emulator = emulate(tmp, "--fault", f"{fault}@+{at_rig_time + 1.0:g}", "--burst", "2")
@@ -218,7 +225,7 @@ def test_a_hardware_fault_ends_safe_named_and_reported(fault: str, cause: str,
     assert t_state.max() > 2.0
     k = json.loads((out / "kpis.json").read_text())
     assert cause in k["ended"]["cause"]
-    assert 2.0 < k["ended"]["t"] < 12.0
+    assert 2.0 < k["ended"]["t"] < 10.0
     report = (out / "report.html").read_text()
     assert "Incomplete run" in report
     print(f"{fault}: ended at rig time {k['ended']['t']:.2f} s ({k['ended']['cause']}); "

@@ -187,7 +187,7 @@ def test_the_other_hosts_launcher_ends_its_services_when_the_orchestrator_goes(
 
 def test_a_full_disk_stops_the_test_names_the_cause_and_reports_what_was_logged(
         tmp_path: Path) -> None:
-    """The log directory on a 1 MiB tmpfs fills up mid-test: the logger exits naming the
+    """The log directory on a 512 KiB tmpfs fills up mid-test: the logger exits naming the
     cause, the launcher e-stops within a second of the last message logged, and the report of
     the data up to then is written (the folder itself is on another file system), marked
     incomplete."""
@@ -196,7 +196,7 @@ def test_a_full_disk_stops_the_test_names_the_cause_and_reports_what_was_logged(
     out = tmp_path / "run"
     log_dir = out / "log"
     log_dir.mkdir(parents=True)
-    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(log_dir)],
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=512k", "tmpfs", str(log_dir)],
                              capture_output=True, text=True)
     if mounted.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here: {mounted.stderr.strip()}")

@@ -45,3 +45,21 @@ def test_patience_lets_a_process_end_by_itself(tmp_path: Path) -> None:
     assert kids.procs["quick"].returncode == 0  # it ended on its own, no signal sent
     kids.terminate(["quick", "unknown"], timeout=1.0)  # already gone, or never started: no-op
     kids.close()
+
+
+def test_a_stopped_process_is_continued_and_ends_on_its_sigterm(tmp_path: Path) -> None:
+    """SIGSTOPped (a hung service, a debugger's halt), SIGTERM alone stays pending until the
+    SIGKILL; with SIGCONT after it the process ends by its own handler, before the timeout."""
+    handler = ("import signal, sys, time\n"
+               "def bye(*_):\n    print('terminated', flush=True); sys.exit(3)\n"
+               "signal.signal(signal.SIGTERM, bye); print('up', flush=True); time.sleep(60)")
+    kids = Processes()
+    kids.spawn("stopped", ["-c", handler], tmp_path / "stopped.log")
+    _up(tmp_path / "stopped.log")
+    kids.procs["stopped"].send_signal(signal.SIGSTOP)
+    start = time.monotonic()
+    kids.terminate(["stopped"], timeout=20.0)
+    assert kids.procs["stopped"].returncode == 3  # its handler ran: not the SIGKILL
+    assert time.monotonic() - start < 10.0
+    kids.close()
+    assert (tmp_path / "stopped.log").read_text().split() == ["up", "terminated"]

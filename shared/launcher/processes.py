@@ -15,9 +15,10 @@ from typing import IO, Any
 class Processes:
     """Named ``python ARGV`` children, each writing its stdout and stderr to its own log file.
 
-    :meth:`terminate` ends a set of them together: SIGTERM to each still running (a service
-    makes its output safe and closes its session), then SIGKILL to any still there when the
-    time is up. Only these PIDs are signalled, never a process group or a name.
+    :meth:`terminate` ends a set of them together: SIGTERM and SIGCONT to each still running (a
+    service makes its output safe and closes its session; a stopped one is continued to do so),
+    then SIGKILL to any still there when the time is up. Only these PIDs are signalled, never a
+    process group or a name.
     """
 
     def __init__(self) -> None:
@@ -50,6 +51,9 @@ class Processes:
                     pass
         for name in self.running(names):
             self.procs[name].send_signal(signal.SIGTERM)
+            # as systemd does: a stopped process (SIGSTOP, a debugger's halt) would hold its
+            # SIGTERM pending until the SIGKILL; continued, it ends as a running one does
+            self.procs[name].send_signal(signal.SIGCONT)
         deadline = time.monotonic() + timeout
         for name in names:
             p = self.procs[name]
