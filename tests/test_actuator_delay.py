@@ -308,28 +308,48 @@ def emulated_experiment(baud: int, dead: float) -> dict[str, float]:
 EXPERIMENT = 9.0  # s of the emulated-hardware experiment
 
 
+# Side by side, two experiments at 57600 and 115200 baud gave the estimates and truths they
+# give alone (within 0.3 ms, in two runs of all seven in pairs), so those run in pairs; at
+# 9600 baud a pair moved the estimate 0.3-0.5 ms towards the edge of its 2 ms, so those run
+# alone.
+PAIRS = {(115200, 0.010): (115200, 0.019), (115200, 0.030): (57600, 0.019)}
+_DONE: dict[tuple[int, float], dict[str, float]] = {}
+
+
+def run_experiments(settings: list[tuple[int, float]]) -> None:
+    """:func:`emulated_experiment` for each setting at once, each in a process of its own at
+    QUALITY_PRIORITY (the driver and the emulator keep their real time whatever runs beside
+    them; inside pytest's worker they would share its interpreter lock with threads of
+    normal priority); the results go to ``_DONE``."""
+    code = ("import json, sys; sys.path.insert(0, sys.argv[1]); import test_actuator_delay as t; "
+            "print(json.dumps(t.emulated_experiment(int(sys.argv[2]), float(sys.argv[3]))))")
+    procs = [subprocess.Popen(
+        [sys.executable, "-c", code, str(Path(__file__).parent), str(baud), repr(dead)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        preexec_fn=(lambda: os.sched_setscheduler(0, os.SCHED_FIFO,
+                                                  os.sched_param(QUALITY_PRIORITY)))
+        if QUALITY_PRIORITY else None) for baud, dead in settings]
+    for setting, proc in zip(settings, procs, strict=True):
+        out, err = proc.communicate(timeout=120)
+        assert proc.returncode == 0, f"{setting}: {err[-3000:]}"
+        _DONE[setting] = json.loads(out.strip().splitlines()[-1])
+
+
 @pytest.mark.zenoh
 @pytest.mark.alone  # over pseudo-terminals: see tests/test_hil.py
 @pytest.mark.parametrize(("baud", "dead"), [
-    (9600, 0.010), (9600, 0.019), (9600, 0.030), (57600, 0.019), (115200, 0.010),
-    (115200, 0.019), (115200, 0.030)])
+    (115200, 0.010), (115200, 0.019), (115200, 0.030), (57600, 0.019),
+    (9600, 0.010), (9600, 0.019), (9600, 0.030)])
 def test_on_the_emulated_hardware_the_estimate_is_within_2_ms_of_the_truth(
         baud: int, dead: float, request: pytest.FixtureRequest) -> None:
-    """:func:`emulated_experiment`, in a process of its own at QUALITY_PRIORITY (the driver and
-    the emulator keep their real time whatever runs beside them; inside pytest's worker they
-    would share its interpreter lock with threads of normal priority)."""
     if baud == 9600 and dead == 0.030:
         request.applymarker(SYNCHRONOUS)
-    code = ("import json, sys; sys.path.insert(0, sys.argv[1]); import test_actuator_delay as t; "
-            "print(json.dumps(t.emulated_experiment(int(sys.argv[2]), float(sys.argv[3]))))")
-    done = subprocess.run(
-        [sys.executable, "-c", code, str(Path(__file__).parent), str(baud), repr(dead)],
-        capture_output=True, text=True, timeout=120,
-        preexec_fn=(lambda: os.sched_setscheduler(0, os.SCHED_FIFO,
-                                                  os.sched_param(QUALITY_PRIORITY)))
-        if QUALITY_PRIORITY else None)
-    assert done.returncode == 0, done.stderr[-3000:]
-    r = json.loads(done.stdout.strip().splitlines()[-1])
+    setting = (baud, dead)
+    if setting not in _DONE:
+        partner = PAIRS.get(setting)
+        run_experiments([setting] if partner is None or partner in _DONE
+                        else [setting, partner])
+    r = _DONE[setting]
     print(f"\n{baud} baud, dead time {1e3 * dead:.0f} ms: estimate "
           f"{1e3 * r['estimate']:.1f} ms, truth {1e3 * r['truth']:.1f} ms "
           f"({r['valid']} windows, correlation {r['correlation']:.4f})")

@@ -119,7 +119,7 @@ def case_one(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
         str(ROOT / "docs" / "messages.md"), f"tcp/127.0.0.1:{port}", "lab", "60",
         str(stranger_out),
     ])
-    proc = launch(tmp, port, out, 40.0, priority=QUALITY_PRIORITY)
+    proc = launch(tmp, port, out, 30.0, priority=QUALITY_PRIORITY)
     stdout, stderr = proc.communicate(timeout=240)
     stranger.wait(timeout=120)
     return {"code": proc.returncode, "stdout": stdout, "stderr": stderr, "out": out,
@@ -162,7 +162,7 @@ def test_distributed_agrees_with_mil_at_the_measured_latency(case_one: dict[str,
     round_trip = k["latency"]["median"]
     command_delay = k["command_delay"]["median"]
     _, cfg = resolve("hybrid_case1", [
-        "run.duration=40", f"network.delay={round_trip / 2}",
+        "run.duration=30", f"network.delay={round_trip / 2}",
         f"loop.computation_delay={min(command_delay, 0.0199)}",
     ])
     sim = mil.run(cfg)

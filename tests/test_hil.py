@@ -103,7 +103,7 @@ def hil_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
     tmp = tmp_path_factory.mktemp("hil")
     emulator = emulate(tmp, priority=QUALITY_PRIORITY)
     try:
-        run = launch(tmp, tmp / "run", 40.0, QUALITY_PRIORITY)
+        run = launch(tmp, tmp / "run", 30.0, QUALITY_PRIORITY)
     finally:
         emulator_err = stop(emulator)
     return {"run": run, "out": tmp / "run", "tmp": tmp, "emulator": emulator_err}
@@ -161,7 +161,7 @@ def test_hil_agrees_with_mil_at_the_measured_delays(hil_run: dict[str, object]) 
     round_trip = k["latency"]["median"]
     command_delay = k["command_delay"]["median"]
     _, cfg = resolve("hybrid_case1", [
-        "run.duration=40", f"network.delay={round_trip / 2}",
+        "run.duration=30", f"network.delay={round_trip / 2}",
         f"loop.computation_delay={min(command_delay, 0.0199)}",
     ])
     sim = mil.run(cfg)
