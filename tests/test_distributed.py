@@ -199,7 +199,7 @@ def test_the_log_exports_open_in_other_tools(case_one: dict[str, object], tmp_pa
 
 def test_killing_the_substructure_drives_actuation_safe(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    proc = launch(tmp_path, free_port(), out, 30.0)
+    proc = launch(tmp_path, free_port(), out, 30.0, "--no-report")
     try:
         wait_for_rig_time(out, 4.0)
         pid = service_pid("substructure", out)
@@ -240,7 +240,7 @@ def test_killing_the_logger_leaves_a_recoverable_file(tmp_path: Path) -> None:
     from rthm.logs.tools import recover
 
     out = tmp_path / "run"
-    proc = launch(tmp_path, free_port(), out, 30.0)
+    proc = launch(tmp_path, free_port(), out, 30.0, "--no-report")
     try:
         wait_for_rig_time(out, 4.0)
         pid = service_pid("logger", out)
@@ -287,7 +287,7 @@ def test_malformed_payloads_on_every_input_stream_are_counted_and_harmless(
         sys.executable, str(ROOT / "tests" / "fuzz_client.py"), f"tcp/127.0.0.1:{port}",
         "lab", str(per_stream), "0.5", str(fuzz_out),
     ])
-    proc = launch(tmp_path, port, out, 25.0)
+    proc = launch(tmp_path, port, out, 25.0, "--no-report")
     try:
         _, stderr = proc.communicate(timeout=300)
         fuzzer.wait(timeout=120)
@@ -337,7 +337,7 @@ def test_a_hung_substructure_trips_the_staleness_limit(tmp_path: Path) -> None:
     from rthm.transport.bus import ServiceSettings
 
     out = tmp_path / "run"
-    proc = launch(tmp_path, free_port(), out, 30.0)
+    proc = launch(tmp_path, free_port(), out, 30.0, "--no-report")
     pid = None
     try:
         wait_for_rig_time(out, 4.0)

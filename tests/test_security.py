@@ -169,7 +169,8 @@ def attacked_run(tmp: Path, *, secure: bool) -> tuple[subprocess.CompletedProces
                      str(tmp / "other" / "actuation.pem"), str(tmp / "other" / "actuation.key")]
     out = tmp / "run"
     proc = subprocess.Popen([*RTHM, "launch", str(dep), "--case", "hybrid_case1", "--duration",
-                             "12", "--startup", "30", "--out", str(out), *loop_priority()],
+                             "12", "--startup", "30", "--out", str(out), "--no-report",
+                             *loop_priority()],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         wait_for_rig_time(out, 2.0)
