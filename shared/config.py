@@ -229,6 +229,23 @@ class SubstructureConfig:
                       "m_N, f0_N given in full scale when > 1 (4.1.5.1)", lo=0.0, lo_open=True)
 
 
+@dataclass(frozen=True)
+class ValidityConfig:
+    frequency: float = _p(0.01, "-", "a valid hybrid test keeps each coupled mode's frequency "
+                          "within this fraction of the baseline's", lo=0.0, hi=1.0)
+    damping: float = _p(0.005, "-", "... its damping ratio within this much of the baseline's "
+                        "(free responses: a step or no load)", lo=0.0, hi=1.0)
+    amplitude: float = _p(0.2, "-", "... its amplitude envelope within this fraction of the "
+                          "baseline's at every checkpoint", lo=0.0, hi=10.0)
+    checkpoints: list[float] = _p([0.25, 0.5, 0.75], "-", "where the envelopes are compared, "
+                                  "as fractions of run.duration (50, 100 and 150 s of a 200 s "
+                                  "run)")
+    band: float = _p(0.3, "-", "each mode is isolated by a band-pass from f/(1+band) to "
+                     "f·(1+band) about its frequency f", lo=0.05, hi=0.9)
+    saturation: float = _p(0.01, "-", "the largest fraction of the run the motor may spend at "
+                           "its speed limit (rig.motor_speed_max)", lo=0.0, hi=1.0)
+
+
 LOAD_KINDS = ("constant", "step", "sine", "chirp", "jonswap")
 
 
@@ -259,6 +276,7 @@ SECTIONS: dict[str, type] = {
     "controller": ControllerConfig,
     "substructure": SubstructureConfig,
     "load": LoadConfig,
+    "validity": ValidityConfig,
 }
 
 
@@ -318,6 +336,7 @@ class Config:
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     substructure: SubstructureConfig = field(default_factory=SubstructureConfig)
     load: LoadConfig = field(default_factory=LoadConfig)
+    validity: ValidityConfig = field(default_factory=ValidityConfig)
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
         return {name: dataclasses.asdict(getattr(self, name)) for name in SECTIONS}
@@ -469,6 +488,10 @@ def validate(c: Config) -> None:
             f"controller.force_max must be <= rig.motor_torque_max / rig.r = "
             f"{max_force_motor:.3g} N (got {c.controller.force_max})"
         )
+    if not all(0.0 < x < 1.0 for x in c.validity.checkpoints) or \
+            list(c.validity.checkpoints) != sorted(set(c.validity.checkpoints)):
+        raise ConfigError("validity.checkpoints must be increasing fractions of run.duration "
+                          f"in (0, 1) (got {list(c.validity.checkpoints)})")
     if len(c.rig.vib_freqs) != len(c.rig.vib_amplitudes):
         raise ConfigError(
             f"rig.vib_amplitudes must have one entry per rig.vib_freqs "

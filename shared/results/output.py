@@ -140,6 +140,18 @@ def summary_lines(kpis: dict[str, Any]) -> list[str]:
         if isinstance(value, int | float) and not isinstance(value, bool):
             lines.append(f"  {label:<34} {fmt.format(value)} {unit}".rstrip())
 
+    verdict = kpis.get("validity")
+    if isinstance(verdict, dict):
+        lines.append(f"  {'verdict':<34} {verdict['verdict'].upper()}")
+        lines += [f"    {reason}" for reason in verdict["reasons"]]
+        for m in (m for m in verdict["modes"] if m["judged"]):
+            ratios = ", ".join(f"{r:.2f}" for r in m["amplitude_ratio"])
+            damping = f", damping {m['damping']:.4f} (baseline {m['damping_baseline']:.4f})" \
+                if m["method"] == "free response" else ""
+            lines.append(f"  {'mode ' + str(m['mode'] + 1) + ' (' + m['method'] + ')':<34} "
+                         f"{m['freq']:.3f} Hz (baseline {m['freq_baseline']:.3f} Hz){damping}, "
+                         f"amplitude ratio {ratios}"
+                         f"{', LIMIT CYCLE' if m['limit_cycle'] else ''}")
     add("force MSE (12.1)", kpis.get("force_mse"), unit="N^2")
     add("force NRMSE", kpis.get("force_nrmse"))
     rths = kpis.get("rths") or {}
@@ -147,7 +159,10 @@ def summary_lines(kpis: dict[str, Any]) -> list[str]:
     add("x_P NRMSE vs baseline", kpis.get("x_P_nrmse"))
     add("x_N NRMSE vs baseline", kpis.get("x_N_nrmse"))
     for ratio in kpis.get("psd_peak_ratios") or []:
-        add(f"x_P PSD peak ratio at {ratio['freq']:.3f} Hz", ratio.get("ratio"))
+        # each spectrum at its own peak near the mode: both frequencies named
+        add(f"x_P PSD peak ratio near {ratio['freq']:.3f} Hz", ratio.get("ratio"),
+            unit=f"(peaks at {ratio['freq_test']:.3f} Hz and baseline "
+                 f"{ratio['freq_baseline']:.3f} Hz)")
     decay = kpis.get("decay") or {}
     if decay:
         if decay.get("overdamped"):

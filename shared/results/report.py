@@ -54,6 +54,10 @@ details { margin: 1em 0; }
 summary { cursor: pointer; font-weight: 600; }
 pre { background: #f7f7f7; padding: 1em; overflow-x: auto; font-size: 0.85em; }
 .note { color: #a33; }
+.verdict { border: 2px solid; border-radius: 4px; padding: 0.6em 1em; margin: 1em 0; }
+.verdict.valid { border-color: #2a7; background: #eefaf2; }
+.verdict.invalid { border-color: #c33; background: #fdf0f0; }
+.verdict ul { margin: 0.4em 0 0 0; }
 """
 
 
@@ -119,8 +123,8 @@ def _kpi_table(kpis: Mapping[str, Any]) -> str:
         return "<p>No KPIs were computed for this run.</p>"
     rows = "".join(
         f'<tr><td>{html.escape(k)}</td><td class="num">{html.escape(v)}</td></tr>'
-        for k, v in _flatten(kpis)
-    )
+        for k, v in _flatten({k: v for k, v in kpis.items() if k != "validity"})
+    )  # the validity has its own table above
     return f"<table><tr><th>KPI</th><th>value</th></tr>{rows}</table>"
 
 
@@ -404,6 +408,47 @@ def _ended_html(kpis: Mapping[str, Any]) -> list[str]:
             "</p>"]
 
 
+def _validity_html(kpis: Mapping[str, Any]) -> list[str]:
+    """The verdict of a hybrid run and its per-mode table (rthm.runtime.evaluate.validity)."""
+    v = kpis.get("validity")
+    if not isinstance(v, Mapping):
+        return []
+    word = str(v["verdict"]).capitalize()
+    reasons = "".join(f"<li>{html.escape(r)}</li>" for r in v["reasons"])
+    lead = (" — each coupled mode of x_P judged against the fully numerical baseline:"
+            if reasons else " — each coupled mode of x_P keeps its frequency, damping and "
+            "amplitude within the tolerances of [validity] of the fully numerical baseline.")
+    kind = "valid" if v["valid"] else "invalid"
+    head = (f'<div class="verdict {kind}"><strong>{word}</strong>{html.escape(lead)}'
+            + (f"<ul>{reasons}</ul>" if reasons else "") + "</div>")
+    rows = []
+    for m in v["modes"]:
+        free = m["method"] == "free response"
+        ratios = ", ".join(f"{c:g} s: {r:.2f}" for c, r in
+                           zip(m["checkpoints"], m["amplitude_ratio"], strict=True))
+        damping = (f"{m['damping']:.4f} / {m['damping_baseline']:.4f}" if free
+                   else "not assessed (forced)")
+        verdict = "valid" if m["valid"] else "not judged" if not m["judged"] else \
+            "<strong>not valid</strong>"
+        rows.append(
+            f"<tr><td>{m['mode'] + 1}</td><td class=\"num\">{m['freq_model']:.3f}</td>"
+            f"<td>{html.escape(m['method'])}</td>"
+            f"<td class=\"num\">{m['freq']:.4f} / {m['freq_baseline']:.4f} "
+            f"({100 * m['freq_error']:+.2f} %)</td><td class=\"num\">{damping}</td>"
+            f"<td class=\"num\">{ratios}</td>"
+            f"<td>{'yes' if m['limit_cycle'] else 'no'}</td><td>{verdict}</td></tr>")
+    sat = v.get("saturation") or {}
+    fraction = sat.get("speed_fraction")
+    sat_line = (f'<p class="meta">Motor at its speed limit ({_number(sat["speed_max"])} rad/s): '
+                f"{100 * fraction:.1f} % of the run.</p>"
+                if isinstance(fraction, float) and math.isfinite(fraction) else "")
+    table = ("<table><tr><th>mode</th><th>model [Hz]</th><th>method</th>"
+             "<th>frequency [Hz]: run / baseline</th><th>damping ratio: run / baseline</th>"
+             "<th>amplitude ratio run/baseline</th><th>limit cycle</th><th>verdict</th></tr>"
+             + "".join(rows) + "</table>")
+    return [head, "<h2>Validity per mode</h2>", table, sat_line]
+
+
 def write_report(result: RunResult, out_dir: Path) -> Path:
     """Write the figures of a run and a self-contained ``report.html`` into ``out_dir``.
 
@@ -476,6 +521,7 @@ def write_report(result: RunResult, out_dir: Path) -> Path:
         f"{_number(duration)} s at {_number(fs)} Hz · "
         f"{'with' if result.baseline else 'no'} baseline</p>",
         *_ended_html(result.kpis),
+        *_validity_html(result.kpis),
         "<h2>Key performance indicators</h2>",
         _kpi_table(result.kpis),
         "<h2>Results</h2>",

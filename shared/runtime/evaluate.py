@@ -9,15 +9,16 @@ criteria J1-J3, PSD peaks, decay damping A.2).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
 import numpy as np
 
-from rthm.blocks import kpis
+from rthm.blocks import kpis, modes
 from rthm.blocks.baseline import CoupledBaseline, ideal_force_response
 from rthm.blocks.substructure import msd_coefficients
-from rthm.config import Config
+from rthm.config import Config, ValidityConfig
 from rthm.rig.virtual import VirtualRig
 from rthm.runtime.result import RunResult
 
@@ -171,6 +172,7 @@ def compute_kpis(result: RunResult, *, k_P: float, rig: VirtualRig | None = None
             out["psd_peak_ratios"] = ratios
             out["psd_ratio_low_mode"] = ratios[0]["ratio"]
             out["psd_ratio_high_mode"] = ratios[-1]["ratio"]
+            out["validity"] = validity(s, b, cfg, freqs)
             if "x_N" in b:
                 out["x_N_nrmse"] = kpis.nrmse(b["x_N"], s["x_N"])
             lat = s["latency"]
@@ -179,3 +181,57 @@ def compute_kpis(result: RunResult, *, k_P: float, rig: VirtualRig | None = None
             if "age" in s:
                 out["age_mean"] = float(np.nanmean(s["age"]))
     return out
+
+
+def validity(s: dict[str, np.ndarray], b: dict[str, np.ndarray], cfg: dict[str, Any],
+             freqs: list[float]) -> dict[str, Any]:
+    """Per-mode verdicts of a hybrid run against its baseline (:mod:`rthm.blocks.modes`) on
+    x_P, and the time the motor spent at its speed limit: ``{"verdict", "valid", "reasons",
+    "modes", "saturation"}``. The verdict is "valid", "not valid" (a mode out of its tolerances,
+    a limit cycle, the motor saturated) or "not judged" (the record cannot show a mode, e.g. it
+    is too short for the lowest mode's band-pass, and nothing else failed).
+
+    A step (or constant) load leaves a free response from the step on (``load.t0``): each
+    mode's frequency, damping and envelope are followed in time. Any other load is forced: each
+    mode is judged on its spectrum."""
+    # a configuration logged before [validity] existed gets its defaults
+    v = {**dataclasses.asdict(ValidityConfig()), **cfg.get("validity", {})}
+    tol: modes.Tolerances = {"frequency": v["frequency"], "damping": v["damping"],
+                             "amplitude": v["amplitude"]}
+    duration = float(cfg["run"]["duration"])
+    checkpoints = [c * duration for c in v["checkpoints"]]
+    free = cfg["load"]["kind"] in ("step", "constant")
+    t = s["t"]
+    T = cfg["loop"]["period"]
+    after = t >= (cfg["load"]["t0"] if cfg["load"]["kind"] == "step" else t[0])
+    x, xb = s["x_P"], b["x_P"]
+    finite = np.isfinite(x)
+    verdicts: list[modes.ModeVerdict] = []
+    for i, f0 in enumerate(freqs):
+        if free:
+            keep = after & finite
+            run = modes.mode_response(t[keep], x[keep], f0, at=checkpoints, band=v["band"])
+            base = modes.mode_response(t[after], xb[after], f0, at=checkpoints,
+                                       band=v["band"])
+        else:
+            run = modes.spectral_response(x[finite], 1.0 / T, f0, band=v["band"],
+                                          checkpoints=len(checkpoints))
+            base = modes.spectral_response(xb, 1.0 / T, f0, band=v["band"],
+                                           checkpoints=len(checkpoints))
+        verdicts.append(modes.judge_mode(run, base, mode=i, freq_model=f0,
+                                         checkpoints=checkpoints, tolerances=tol, free=free))
+    reasons = [r for m in verdicts for r in m["reasons"]]
+    rig = cfg["rig"]
+    at_limit = modes.saturation_fraction(s["theta_M"], T, rig["motor_speed_max"]) \
+        if "theta_M" in s else math.nan
+    saturated = math.isfinite(at_limit) and at_limit > v["saturation"]
+    if saturated:
+        reasons.append(f"the motor ran at its speed limit ({rig['motor_speed_max']:g} rad/s) "
+                       f"{100 * at_limit:.1f} % of the time (tolerance "
+                       f"{100 * v['saturation']:g} %): the rig cannot follow the reference")
+    failed = saturated or any(m["judged"] and not m["valid"] for m in verdicts)
+    judged = all(m["judged"] for m in verdicts)
+    verdict = "not valid" if failed else "valid" if judged else "not judged"
+    return {"verdict": verdict, "valid": verdict == "valid", "reasons": reasons,
+            "modes": verdicts,
+            "saturation": {"speed_fraction": at_limit, "speed_max": rig["motor_speed_max"]}}
