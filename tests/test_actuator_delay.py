@@ -329,8 +329,14 @@ def run_experiments(settings: list[tuple[int, float]]) -> None:
         preexec_fn=(lambda: os.sched_setscheduler(0, os.SCHED_FIFO,
                                                   os.sched_param(QUALITY_PRIORITY)))
         if QUALITY_PRIORITY else None) for baud, dead in settings]
-    for setting, proc in zip(settings, procs, strict=True):
-        out, err = proc.communicate(timeout=120)
+    try:
+        results = [proc.communicate(timeout=120) for proc in procs]
+    finally:  # none outlives its test, to run beside the next timing-bound one
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    for setting, proc, (out, err) in zip(settings, procs, results, strict=True):
         assert proc.returncode == 0, f"{setting}: {err[-3000:]}"
         _DONE[setting] = json.loads(out.strip().splitlines()[-1])
 

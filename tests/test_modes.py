@@ -116,16 +116,74 @@ def test_a_record_too_short_for_the_band_pass_is_not_judged() -> None:
     v = modes.judge_mode(r, r, mode=0, freq_model=f, checkpoints=[6.0], tolerances=TOL,
                          free=True)
     assert not v["judged"] and not v["valid"]
-    # two periods, and three time constants of the band-pass lost at each end
+    # two periods, and 3/(π·bandwidth) lost to the band-pass at each end
     need = 2 / f + 2 * 3 / (math.pi * (1.3 * f - f / 1.3))
-    assert v["reasons"] == [f"mode 1 ({f:.3f} Hz): not judged: the record after the step is "
-                            f"too short for its band-pass (it needs {need:.0f} s)"]
+    assert v["reasons"] == [f"mode 1 ({f:.3f} Hz): not judged: the record is too short for it "
+                            f"(it needs {need:.0f} s) (the baseline's record)"]
 
 
-@pytest.mark.parametrize("bad", [0.0, -1.0, math.nan, 30.0])
-def test_a_mode_frequency_outside_the_record_is_refused(bad: float) -> None:
-    with pytest.raises(ValueError):
-        modes.mode_response(t, decay(*HIGH), bad)
+def test_a_run_equal_to_its_baseline_whose_checkpoints_lie_outside_is_not_judged() -> None:
+    """80 s: the window shows the low mode from 18 to 62 s only; the 20 s and 60 s checkpoints
+    are outside it: not judged (and not "not valid")."""
+    short = t < 80.0
+    x = (decay(*LOW) + decay(*HIGH))[short]
+    at = [20.0, 40.0, 60.0]
+    r = modes.mode_response(t[short], x, LOW[0], at=at)
+    v = modes.judge_mode(r, r, mode=0, freq_model=LOW[0], checkpoints=at, tolerances=TOL,
+                         free=True)
+    assert not v["judged"] and not v["valid"]
+    assert "not judged: the record does not show its envelope at 20, 60 s" in v["reasons"][0]
+
+
+@pytest.mark.parametrize("record", ["constant", "nan", "uneven"])
+def test_records_that_cannot_show_a_mode_are_not_judged(record: str) -> None:
+    """No motion (a constant: rounding is no mode), a missing sample, uneven time steps."""
+    x = decay(*HIGH) + 0.0123
+    tt = t.copy()
+    if record == "constant":
+        x = np.full(t.size, 0.0123)
+    elif record == "nan":
+        x[5000] = math.nan
+    else:
+        tt[5000:] += 2.0  # a gap of 2 s in the time stamps
+    base = modes.mode_response(tt, x, HIGH[0], at=AT)
+    v = modes.judge_mode(base, base, mode=1, freq_model=HIGH[0], checkpoints=AT,
+                         tolerances=TOL, free=True)
+    want = {"constant": "there is no motion in it", "nan": "samples are missing",
+            "uneven": "time steps are not uniform"}[record]
+    assert not v["judged"] and want in v["reasons"][0], v["reasons"]
+
+
+def test_a_mode_whose_band_reaches_the_nyquist_frequency_is_not_judged() -> None:
+    r = modes.mode_response(t, decay(*HIGH), 20.0, at=AT)  # 26 Hz at band 0.3, Nyquist 25 Hz
+    assert "reaches the Nyquist frequency" in r["problem"]
+
+
+def test_a_linear_mode_less_damped_than_its_baseline_is_no_limit_cycle() -> None:
+    """ζ = 0.00005 against 0.0003: its decay does not change with its amplitude, so no limit
+    cycle; 13 % more amplitude than the baseline's at 150 s is inside the ±20 %, and 0.005
+    of ζ far beyond: valid (a tighter [validity] would say otherwise)."""
+    f = HIGH[0]
+    v = judge(decay(f, 5e-5, 0.005), decay(f, 3e-4, 0.005), f)
+    assert not v["limit_cycle"] and v["valid"]
+    assert v["amplitude_ratio"][-1] == pytest.approx(math.exp(2.5e-4 * 2 * math.pi * f * 150),
+                                                     rel=0.01)
+    strict = modes.judge_mode(modes.mode_response(t, decay(f, 5e-5, 0.005), f, at=AT),
+                              modes.mode_response(t, decay(f, 3e-4, 0.005), f, at=AT), mode=1,
+                              freq_model=f, checkpoints=AT, free=True,
+                              tolerances={**TOL, "amplitude": 0.1})
+    assert not strict["valid"] and not strict["limit_cycle"]
+
+
+def test_a_forced_mode_is_judged_on_a_refined_spectral_peak() -> None:
+    """Two sines 0.94 % apart: the refined peak says so, within the 1 % tolerance (one Welch
+    bin is 1.9 % of 0.53 Hz)."""
+    fs = 1 / T
+    base = modes.spectral_response(np.sin(2 * math.pi * 0.530 * t), fs, 0.53)
+    run = modes.spectral_response(np.sin(2 * math.pi * 0.535 * t), fs, 0.53)
+    assert run["freq"] / base["freq"] - 1 == pytest.approx(0.0094, abs=0.003)
+    assert run["amplitude_start"] / base["amplitude_start"] == pytest.approx(1.0, abs=0.05)
+    assert base["amplitude_start"] == pytest.approx(1.0, rel=0.05)  # √(2∫P df) of a unit sine
 
 
 def test_saturation_is_the_fraction_of_steps_at_the_speed_limit() -> None:

@@ -146,11 +146,15 @@ def summary_lines(kpis: dict[str, Any]) -> list[str]:
         lines += [f"    {reason}" for reason in verdict["reasons"]]
         for m in (m for m in verdict["modes"] if m["judged"]):
             ratios = ", ".join(f"{r:.2f}" for r in m["amplitude_ratio"])
+            label = f"mode {m['mode'] + 1} ({m['method']})"
+            if not math.isfinite(m["freq"]):
+                lines.append(f"  {label:<34} died out (baseline {m['freq_baseline']:.3f} Hz), "
+                             f"amplitude ratio {ratios}")
+                continue
             damping = f", damping {m['damping']:.4f} (baseline {m['damping_baseline']:.4f})" \
                 if m["method"] == "free response" else ""
-            lines.append(f"  {'mode ' + str(m['mode'] + 1) + ' (' + m['method'] + ')':<34} "
-                         f"{m['freq']:.3f} Hz (baseline {m['freq_baseline']:.3f} Hz){damping}, "
-                         f"amplitude ratio {ratios}"
+            lines.append(f"  {label:<34} {m['freq']:.3f} Hz (baseline "
+                         f"{m['freq_baseline']:.3f} Hz){damping}, amplitude ratio {ratios}"
                          f"{', LIMIT CYCLE' if m['limit_cycle'] else ''}")
     add("force MSE (12.1)", kpis.get("force_mse"), unit="N^2")
     add("force NRMSE", kpis.get("force_nrmse"))

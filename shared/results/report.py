@@ -421,20 +421,23 @@ def _validity_html(kpis: Mapping[str, Any]) -> list[str]:
     kind = "valid" if v["valid"] else "invalid"
     head = (f'<div class="verdict {kind}"><strong>{word}</strong>{html.escape(lead)}'
             + (f"<ul>{reasons}</ul>" if reasons else "") + "</div>")
+    def num(x: float, fmt: str) -> str:
+        return format(x, fmt) if math.isfinite(x) else "—"
+
     rows = []
     for m in v["modes"]:
         free = m["method"] == "free response"
-        ratios = ", ".join(f"{c:g} s: {r:.2f}" for c, r in
+        ratios = ", ".join(f"{c:g} s: {num(r, '.2f')}" for c, r in
                            zip(m["checkpoints"], m["amplitude_ratio"], strict=True))
-        damping = (f"{m['damping']:.4f} / {m['damping_baseline']:.4f}" if free
+        damping = (f"{num(m['damping'], '.4f')} / {num(m['damping_baseline'], '.4f')}" if free
                    else "not assessed (forced)")
         verdict = "valid" if m["valid"] else "not judged" if not m["judged"] else \
             "<strong>not valid</strong>"
         rows.append(
             f"<tr><td>{m['mode'] + 1}</td><td class=\"num\">{m['freq_model']:.3f}</td>"
             f"<td>{html.escape(m['method'])}</td>"
-            f"<td class=\"num\">{m['freq']:.4f} / {m['freq_baseline']:.4f} "
-            f"({100 * m['freq_error']:+.2f} %)</td><td class=\"num\">{damping}</td>"
+            f"<td class=\"num\">{num(m['freq'], '.4f')} / {num(m['freq_baseline'], '.4f')} "
+            f"({num(100 * m['freq_error'], '+.2f')} %)</td><td class=\"num\">{damping}</td>"
             f"<td class=\"num\">{ratios}</td>"
             f"<td>{'yes' if m['limit_cycle'] else 'no'}</td><td>{verdict}</td></tr>")
     sat = v.get("saturation") or {}

@@ -205,16 +205,16 @@ def validity(s: dict[str, np.ndarray], b: dict[str, np.ndarray], cfg: dict[str, 
     T = cfg["loop"]["period"]
     after = t >= (cfg["load"]["t0"] if cfg["load"]["kind"] == "step" else t[0])
     x, xb = s["x_P"], b["x_P"]
-    finite = np.isfinite(x)
     verdicts: list[modes.ModeVerdict] = []
     for i, f0 in enumerate(freqs):
+        # samples missing from x (a gap) make the mode not judged: dropping them would join
+        # the record across the gap and shift its phase
         if free:
-            keep = after & finite
-            run = modes.mode_response(t[keep], x[keep], f0, at=checkpoints, band=v["band"])
+            run = modes.mode_response(t[after], x[after], f0, at=checkpoints, band=v["band"])
             base = modes.mode_response(t[after], xb[after], f0, at=checkpoints,
                                        band=v["band"])
         else:
-            run = modes.spectral_response(x[finite], 1.0 / T, f0, band=v["band"],
+            run = modes.spectral_response(x, 1.0 / T, f0, band=v["band"],
                                           checkpoints=len(checkpoints))
             base = modes.spectral_response(xb, 1.0 / T, f0, band=v["band"],
                                            checkpoints=len(checkpoints))
