@@ -12,7 +12,14 @@ from typing import Any
 
 import numpy as np
 import pytest
-from test_distributed import free_port, loop_priority, wait_for_rig_time
+from test_distributed import (
+    LOOP_PRIORITY,
+    QUALITY,
+    QUALITY_PRIORITY,
+    free_port,
+    loop_priority,
+    wait_for_rig_time,
+)
 from test_groups import FakeSession
 
 from rthm.cases import resolve
@@ -153,8 +160,8 @@ def test_a_secure_deployment_needs_tls_and_the_router(tmp_path: Path) -> None:
             load_deployment(bad)
 
 
-def attacked_run(tmp: Path, *, secure: bool) -> tuple[subprocess.CompletedProcess[str],
-                                                     dict[str, Any], Path]:
+def attacked_run(tmp: Path, *, secure: bool, priority: int = LOOP_PRIORITY,
+                 ) -> tuple[subprocess.CompletedProcess[str], dict[str, Any], Path]:
     """Case I for 12 s with the attacker running from rig time 2 s for 5 s."""
     port = free_port()
     dep = secure_deployment(tmp, port, secure=secure)
@@ -170,7 +177,7 @@ def attacked_run(tmp: Path, *, secure: bool) -> tuple[subprocess.CompletedProces
     out = tmp / "run"
     proc = subprocess.Popen([*RTHM, "launch", str(dep), "--case", "hybrid_case1", "--duration",
                              "12", "--startup", "30", "--out", str(out), "--no-report",
-                             *loop_priority()],
+                             *loop_priority(priority)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         wait_for_rig_time(out, 2.0)
@@ -209,9 +216,10 @@ def test_without_security_a_foreign_client_reads_and_drives_everything(tmp_path:
 
 
 @pytest.mark.zenoh
-def test_with_security_every_attack_is_refused_and_the_run_is_unaffected(
+@QUALITY  # it judges the loop's motion against the baseline: one such run at a time, its loop
+def test_with_security_every_attack_is_refused_and_the_run_is_unaffected(  # above the others'
         tmp_path: Path) -> None:
-    done, report, out = attacked_run(tmp_path, secure=True)
+    done, report, out = attacked_run(tmp_path, secure=True, priority=QUALITY_PRIORITY)
     assert done.returncode == 0, done.stderr
     opened = report["opened"]
     assert opened == {"plaintext": False, "other_ca": False, "identity": True}, report
