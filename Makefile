@@ -46,11 +46,13 @@ test: $(BIN)/.installed
 	if [ $$rc -eq 5 ]; then echo "pytest collected no timing tests: treating as a failure"; exit 1; fi; \
 	exit $$rc
 
-# the wall-clock benchmarks: the MIL runner's speed, and the injected-delay figures across
-# separate distributed runs with their targets (about 6 minutes)
+# the wall-clock benchmarks: the MIL runner's speed, the injected-delay figures across
+# separate distributed runs and the actuator-delay estimate against the emulator's truth at
+# each baud rate and dead time, with their targets (about 9 minutes)
 bench: $(BIN)/.installed
 	$(BIN)/rthm bench mil
-	$(BIN)/python -m pytest -q -s -m bench tests/test_delay_injection.py; rc=$$?; \
+	$(BIN)/python -m pytest -q -s -m bench tests/test_delay_injection.py \
+	  tests/test_actuator_delay.py; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no bench tests: treating as a failure"; exit 1; fi; \
 	exit $$rc
 

@@ -5,6 +5,8 @@ virtual rig, and on the emulated hardware in real time at 9600 and 115200 baud w
 dead times of 10, 19 and 30 ms, where the reference is the emulator's own truth: the phase
 delay at the command's frequency between the commanded angle (at its sample time) and the
 true motor angle, from a least-squares sine fit (not the estimator's cross-correlation).
+``make test`` runs one pair of those experiments with a bound on behaviour (5 ms); every setting
+to its target (2 ms) is ``make bench``'s.
 """
 
 from __future__ import annotations
@@ -308,19 +310,20 @@ def emulated_experiment(baud: int, dead: float) -> dict[str, float]:
 EXPERIMENT = 9.0  # s of the emulated-hardware experiment
 
 
-# Side by side, two experiments at 57600 and 115200 baud gave the estimates and truths they
-# give alone (within 0.3 ms, in two runs of all seven in pairs), so those run in pairs; at
-# 9600 baud a pair moved the estimate 0.3-0.5 ms towards the edge of its 2 ms, so those run
-# alone.
+# make bench: side by side, two experiments at 57600 and 115200 baud gave the estimates and
+# truths they give alone (within 0.3 ms, in two runs of all seven in pairs), so those run in
+# pairs; at 9600 baud a pair moved the estimate 0.3-0.5 ms towards the edge of its 2 ms, so
+# those run alone.
 PAIRS = {(115200, 0.010): (115200, 0.019), (115200, 0.030): (57600, 0.019)}
-_DONE: dict[tuple[int, float], dict[str, float]] = {}
+Results = dict[tuple[int, float], dict[str, float]]
+_DONE: dict[str, Results] = {"bench": {}, "test": {}}
 
 
-def run_experiments(settings: list[tuple[int, float]]) -> None:
+def run_experiments(settings: list[tuple[int, float]], done: Results) -> None:
     """:func:`emulated_experiment` for each setting at once, each in a process of its own at
     QUALITY_PRIORITY (the driver and the emulator keep their real time whatever runs beside
     them; inside pytest's worker they would share its interpreter lock with threads of
-    normal priority); the results go to ``_DONE``."""
+    normal priority); the results go to ``done``."""
     code = ("import json, sys; sys.path.insert(0, sys.argv[1]); import test_actuator_delay as t; "
             "print(json.dumps(t.emulated_experiment(int(sys.argv[2]), float(sys.argv[3]))))")
     procs = [subprocess.Popen(
@@ -338,24 +341,19 @@ def run_experiments(settings: list[tuple[int, float]]) -> None:
                 proc.wait()
     for setting, proc, (out, err) in zip(settings, procs, results, strict=True):
         assert proc.returncode == 0, f"{setting}: {err[-3000:]}"
-        _DONE[setting] = json.loads(out.strip().splitlines()[-1])
+        done[setting] = json.loads(out.strip().splitlines()[-1])
 
 
-@pytest.mark.zenoh
-@pytest.mark.alone  # over pseudo-terminals: see tests/test_hil.py
-@pytest.mark.parametrize(("baud", "dead"), [
-    (115200, 0.010), (115200, 0.019), (115200, 0.030), (57600, 0.019),
-    (9600, 0.010), (9600, 0.019), (9600, 0.030)])
-def test_on_the_emulated_hardware_the_estimate_is_within_2_ms_of_the_truth(
-        baud: int, dead: float, request: pytest.FixtureRequest) -> None:
-    if baud == 9600 and dead == 0.030:
-        request.applymarker(SYNCHRONOUS)
+def check_experiment(baud: int, dead: float, tolerance: float,
+                     pairs: dict[tuple[int, float], tuple[int, float]], done: Results) -> None:
+    """Runs the setting (with its partner in ``pairs`` beside it, unless that ran) and checks
+    its estimate against its truth to ``tolerance`` [s]."""
     setting = (baud, dead)
-    if setting not in _DONE:
-        partner = PAIRS.get(setting)
-        run_experiments([setting] if partner is None or partner in _DONE
-                        else [setting, partner])
-    r = _DONE[setting]
+    if setting not in done:
+        partner = pairs.get(setting)
+        run_experiments([setting] if partner is None or partner in done
+                        else [setting, partner], done)
+    r = done[setting]
     print(f"\n{baud} baud, dead time {1e3 * dead:.0f} ms: estimate "
           f"{1e3 * r['estimate']:.1f} ms, truth {1e3 * r['truth']:.1f} ms "
           f"({r['valid']} windows, correlation {r['correlation']:.4f})")
@@ -365,4 +363,34 @@ def test_on_the_emulated_hardware_the_estimate_is_within_2_ms_of_the_truth(
     else:
         assert r["lone"] == 0, r["lone"]
     assert r["valid"] >= 3
-    assert r["estimate"] == pytest.approx(r["truth"], abs=0.002)
+    assert r["estimate"] == pytest.approx(r["truth"], abs=tolerance)
+
+
+# make test: the estimator on the line as it behaves, one pair at the two ends of the baud
+# range, side by side and beside another emulated-hardware launch (marker pty); a bound on
+# behaviour (a wrong sign, a missed batch, a lost read-back is off by 10-40 ms), not on the
+# figure
+CI_PAIR = {(9600, 0.019): (115200, 0.019)}
+
+
+@pytest.mark.zenoh
+@pytest.mark.pty
+@pytest.mark.xdist_group("actuator-delay-pair")
+@pytest.mark.parametrize(("baud", "dead"), [(9600, 0.019), (115200, 0.019)])
+def test_on_the_emulated_hardware_the_estimate_follows_the_truth(baud: int,
+                                                                 dead: float) -> None:
+    check_experiment(baud, dead, 0.005, CI_PAIR, _DONE["test"])
+
+
+# make bench: the figure and its target, every setting, at most two at a time and the
+# 9600-baud ones alone, with nothing else running
+@pytest.mark.zenoh
+@pytest.mark.bench
+@pytest.mark.parametrize(("baud", "dead"), [
+    (115200, 0.010), (115200, 0.019), (115200, 0.030), (57600, 0.019),
+    (9600, 0.010), (9600, 0.019), (9600, 0.030)])
+def test_on_the_emulated_hardware_the_estimate_is_within_2_ms_of_the_truth(
+        baud: int, dead: float, request: pytest.FixtureRequest) -> None:
+    if baud == 9600 and dead == 0.030:
+        request.applymarker(SYNCHRONOUS)
+    check_experiment(baud, dead, 0.002, PAIRS, _DONE["bench"])

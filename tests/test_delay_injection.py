@@ -6,15 +6,18 @@ model host's substructure (and its launcher) reach the router only through a
 :class:`rthm.tools.delayproxy.DelayProxy` in this process.
 
 ``make test`` runs one run of 34 s whose delay is stepped 0 → 10 → 25 ms each way at run time
-(the step of the load at ``STEP_AT``): the force reference's round trip grows by twice the
-injected delay within the run, and the substructure's horizon follows the measured age.
+(the step of the load at ``STEP_AT``), beside other launches: the force reference's round trip
+grows by twice the injected delay within the run (to ``BEHAVIOUR``: a delay applied one way
+only, or not at all, is off by 10-25 ms), and the substructure's horizon follows the measured
+age. The same run's figure to 1 ms is a benchmark.
 
 The wall-clock figures across separate runs are a benchmark (marker ``bench``, ``make bench``:
-``pytest -m bench -s tests/test_delay_injection.py``; about 6 minutes): six runs of 34 s with
-0, 10 and 25 ms each way (25 ms four times: adaptive and fixed horizon, twice); their targets
-are the asserts (round trip + 2 × delay to ``RUN_SCATTER``, the horizon at ``horizon + age``,
-the adaptive horizon's x_P NRMSE below the fixed one's). The figures are printed and written
-to ``delay_injection.json`` in the test's temporary directory.
+``pytest -m bench -s tests/test_delay_injection.py``; about 7 minutes): six runs of 34 s with
+0, 10 and 25 ms each way (25 ms four times: adaptive and fixed horizon, twice), and the stepped
+run with nothing beside it; their targets are the asserts (the stepped run's extra round trip
+to 1 ms, round trip + 2 × delay to ``RUN_SCATTER`` across runs, the horizon at
+``horizon + age``, the adaptive horizon's x_P NRMSE below the fixed one's). The figures are
+printed and written to ``delay_injection.json`` in the test's temporary directory.
 """
 
 from __future__ import annotations
@@ -38,7 +41,9 @@ from rthm.cases import resolve
 from rthm.tools.delayproxy import DelayProxy
 from rthm.transport.bus import read_epoch
 
-pytestmark = [pytest.mark.zenoh, pytest.mark.alone]
+pytestmark = pytest.mark.zenoh
+# the tests that share the stepped run: one worker, one run
+STEPPED = pytest.mark.xdist_group("delay-stepped")
 
 RTHM = [sys.executable, "-m", "rthm.cli"]
 DURATION = 34.0  # s of rig time per run
@@ -54,6 +59,8 @@ FIRST_BLOCK = 14.0
 # (5-7 ms here) wanders by about ±1 ms over seconds and differs by up to ~1.5 ms from one run
 # to the next on this 2-core host; within one run it is common to all blocks.
 RUN_SCATTER = 0.002
+# s: make test's bound on the stepped run's extra round trip, beside two other launches
+BEHAVIOUR = 0.005
 # s: Case I's 3 N step comes at this rig time, not at t = 0 as in (13.1)-(13.2). A step at the
 # first sample cannot be brought forward by any horizon (the numerical model cannot act before
 # the test starts), so its effect on the rig would lag by the whole loop delay whatever the
@@ -285,16 +292,26 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Run]:
     return results
 
 
+@STEPPED
 @pytest.mark.parametrize("delay", DELAYS[1:])
 def test_round_trip_grows_by_twice_the_delay_stepped_in_one_run(stepped: Run,
                                                                 delay: float) -> None:
-    """To 1 ms: the software part of the round trip is common to the blocks of one run.
-    (Before the sensing waited for the frame of its grid instant, samples taken one 4 ms
-    frame early added 4 ms steps to the round trip.)"""
+    """The software part of the round trip is common to the blocks of one run; beside other
+    launches it wanders by a few ms."""
+    steps = step_medians(stepped)
+    assert steps[DELAYS.index(delay)] - steps[0] == pytest.approx(2 * delay, abs=BEHAVIOUR)
+
+
+@pytest.mark.bench
+@pytest.mark.parametrize("delay", DELAYS[1:])
+def test_round_trip_grows_by_twice_the_stepped_delay_to_1_ms(stepped: Run, delay: float) -> None:
+    """To 1 ms with nothing beside it. (Before the sensing waited for the frame of its grid
+    instant, samples taken one 4 ms frame early added 4 ms steps to the round trip.)"""
     steps = step_medians(stepped)
     assert steps[DELAYS.index(delay)] - steps[0] == pytest.approx(2 * delay, abs=1e-3)
 
 
+@STEPPED
 def test_the_substructure_horizon_follows_the_stepped_delay(stepped: Run) -> None:
     """At the end of the last block (25 ms each way): the substructure's horizon is the
     predictor's plus the smoothed age of the reference in use, which covers the round trip."""

@@ -158,6 +158,24 @@ def test_vibration_does_not_depend_on_the_block_size(block: int) -> None:
     np.testing.assert_array_equal(reference, blocked)
 
 
+@pytest.mark.parametrize("zeta", [0.02, 0.3])
+def test_vibration_filter_gives_scipys_lfilter_bit_for_bit(zeta: float) -> None:
+    """The rig's AR(2) resonator (written out so that the rig service does not import
+    scipy.signal) against scipy.signal.lfilter from a non-zero state: the same bits."""
+    from scipy import signal
+
+    from rthm.rig.virtual import _ar2_filter
+
+    rho, c = math.exp(-zeta * 110.0 * 1e-3), math.cos(110.0 * 1e-3)
+    den = [1.0, -2.0 * rho * c, rho**2]
+    e = np.random.default_rng(7).standard_normal(5000) * 0.03
+    z = np.array([0.013, -0.011])
+    y, z_end = _ar2_filter(e, den, z)
+    y_ref, z_ref = signal.lfilter([1.0], den, e, zi=z)
+    np.testing.assert_array_equal(y, y_ref)
+    np.testing.assert_array_equal(z_end, z_ref)
+
+
 def test_vibration_memory_does_not_grow_with_the_duration() -> None:
     """A 20 000 s rig holds one block of vibration, not 20 million samples per resonator."""
     tracemalloc.start()

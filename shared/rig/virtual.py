@@ -33,7 +33,6 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import signal
 
 from rthm.config import RigConfig
 from rthm.rig.interface import SensorFrame, calibration_of, rest_position
@@ -54,6 +53,24 @@ class RigState:
     tension: float
 
 
+def _ar2_filter(e: np.ndarray, den: list[float], z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``y[k] = e[k] − den[1]·y[k−1] − den[2]·y[k−2]`` from the state ``z``, as
+    ``scipy.signal.lfilter([1.0], den, e, zi=z)`` computes it (its transposed direct form II,
+    the same operations in the same order less the products with its zero numerator terms,
+    which change at most the sign of a zero: the same bits, a test compares them); returns
+    ``(y, z)``. Here and not from scipy: importing ``scipy.signal`` costs the rig service
+    about 1.5 s of CPU at every start."""
+    a1, a2 = den[1], den[2]
+    z0, z1 = float(z[0]), float(z[1])
+    y = []
+    for x in e.tolist():
+        out = z0 + x
+        z0 = z1 - out * a1
+        z1 = -(out * a2)
+        y.append(out)
+    return np.array(y), np.array([z0, z1])
+
+
 def _ar2_gain(rho: float, c: float) -> float:
     """Stationary std of y[k] = 2ρc·y[k−1] − ρ²·y[k−2] + e[k] for unit-variance e."""
     a1, a2 = 2.0 * rho * c, -(rho**2)
@@ -69,8 +86,8 @@ class VibrationSource:
     ``σ`` scaled so that ``y`` has the configured rms; the first ``warmup`` samples (the filter's
     start transient) are discarded. Samples are generated ``block`` at a time with the filter
     state carried over, so the series is the same for any block size and any run length, and
-    only one block is held in memory; the default block (4096 samples, 4 s at 1 kHz) takes a
-    fraction of a millisecond to generate, a short pause for a real-time rig service.
+    only one block is held in memory; the default block (1024 samples, 1 s at 1 kHz) takes
+    about 0.3 ms a resonator to generate, a short pause for a real-time rig service.
 
     Parameters
     ----------
@@ -85,7 +102,7 @@ class VibrationSource:
         params: RigConfig,
         seed_sequence: np.random.SeedSequence,
         *,
-        block: int = 4096,
+        block: int = 1024,
         warmup: int = 2000,
     ) -> None:
         if block < 1:
@@ -105,7 +122,7 @@ class VibrationSource:
             sigma = amp / _ar2_gain(rho, c)
             zi = np.zeros(2)
             if warmup:
-                _, zi = signal.lfilter([1.0], den, rng.standard_normal(warmup) * sigma, zi=zi)
+                _, zi = _ar2_filter(rng.standard_normal(warmup) * sigma, den, zi)
             self._resonators.append((rng, sigma, den, zi))
         self._start = 0  # index of the first sample of the block held
         self._values = np.zeros(0)
@@ -114,7 +131,7 @@ class VibrationSource:
         self._start += self._values.size
         total = np.zeros(self.block)
         for i, (rng, sigma, den, zi) in enumerate(self._resonators):
-            y, zi = signal.lfilter([1.0], den, rng.standard_normal(self.block) * sigma, zi=zi)
+            y, zi = _ar2_filter(rng.standard_normal(self.block) * sigma, den, zi)
             self._resonators[i] = (rng, sigma, den, zi)
             total += y
         self._values = total
@@ -151,7 +168,7 @@ class VirtualRig:
         duration: float | None = None,
         tension: float = 2.0,
         attached: bool = True,
-        vibration_block: int = 4096,
+        vibration_block: int = 1024,
     ) -> None:
         del duration  # the vibration is generated block by block, as far as the rig runs
         p = params
