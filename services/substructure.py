@@ -29,9 +29,10 @@ class SubstructureService(Service):
         self._version = version
         if self.model.last_t is not None and msg["t"] <= self.model.last_t:
             return True
-        force, F_ext = self.model.step(msg["t"], msg["x_pred"], msg["horizon_sub"])
-        self.publish("force_ref", msg["t"], force_ref=force, x_N=self.model.position(),
-                     F_ext=F_ext if F_ext == F_ext else 0.0)
+        out = self.model.step(msg["t"], msg["x_pred"], msg["horizon_sub"])
+        # x_N and F_ext stand for the model's time t + horizon_sub (SubstructureOutput)
+        self.publish("force_ref", msg["t"], force_ref=out.force, x_N=out.x_N,
+                     F_ext=out.F_ext if out.F_ext == out.F_ext else 0.0)
         return True
 
 

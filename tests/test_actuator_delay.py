@@ -367,15 +367,15 @@ def check_experiment(baud: int, dead: float, tolerance: float,
 
 
 # make test: the estimator on the line as it behaves, one pair at the two ends of the baud
-# range, side by side and beside another emulated-hardware launch (marker pty); a bound on
-# behaviour (a wrong sign, a missed batch, a lost read-back is off by 10-40 ms), not on the
-# figure
+# range, side by side; a bound on behaviour (a wrong sign, a missed batch, a lost read-back is
+# off by 10-40 ms), not on the figure. With the timing-bound tests (marker alone): beside a
+# launch on emulated hardware, the pair's two real-time processes starved the kernel's
+# pseudo-terminal workers, and that launch's motion controller seemed not to answer.
 CI_PAIR = {(9600, 0.019): (115200, 0.019)}
 
 
 @pytest.mark.zenoh
-@pytest.mark.pty
-@pytest.mark.xdist_group("actuator-delay-pair")
+@pytest.mark.alone
 @pytest.mark.parametrize(("baud", "dead"), [(9600, 0.019), (115200, 0.019)])
 def test_on_the_emulated_hardware_the_estimate_follows_the_truth(baud: int,
                                                                  dead: float) -> None:

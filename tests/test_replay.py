@@ -236,9 +236,9 @@ def _record(config: Config, stem: Path, *, streams: tuple[str, ...]) -> tuple[Pa
             age = tk - t_echo
             publish("latency", e.t, latency=age, age=age, latency_smoothed=age)
             estimation.update_latency(age)
-        F_N, F_ext = sub.step(e.t, e.x_pred, e.horizon_sub)
-        publish("force_ref", e.t, force_ref=F_N, x_N=sub.position(), F_ext=F_ext)
-        pending = (e.t, F_N)
+        out = sub.step(e.t, e.x_pred, e.horizon_sub)
+        publish("force_ref", e.t, force_ref=out.force, x_N=out.x_N, F_ext=out.F_ext)
+        pending = (e.t, out.force)
         for name in truth:
             truth[name].append(cmd if name == "theta_M_cmd" else getattr(e, name))
         rig.command(cmd, tk + c.loop.computation_delay)

@@ -13,10 +13,29 @@ from rthm.config import Config, ConfigError
 from rthm.logs.tools import read_valid
 
 
+def model_times(force_ref: dict[str, np.ndarray] | None,
+                predicted: dict[str, np.ndarray] | None) -> np.ndarray:
+    """The model time of each logged force reference: its echoed sample time ``t`` plus the
+    ``horizon_sub`` of the predicted sample of that time (nan where that sample is not in the
+    log)."""
+    if force_ref is None:
+        return np.zeros(0)
+    t_ref = np.asarray(force_ref["t"], dtype=float)
+    if predicted is None or "horizon_sub" not in predicted or not predicted["t"].size:
+        return np.full(t_ref.size, np.nan)
+    order = np.argsort(predicted["t"], kind="stable")
+    tp = np.asarray(predicted["t"], dtype=float)[order]
+    h = np.asarray(predicted["horizon_sub"], dtype=float)[order]
+    idx = np.minimum(np.searchsorted(tp, t_ref), tp.size - 1)
+    same = tp[idx] == t_ref  # the echo carries the sample's own time, bit for bit
+    return np.where(same, t_ref + h[idx], np.nan)
+
+
 def collect(out: Path, config: Config, case: str) -> Any:
     """Build a RunResult from the logger's MCAP file: the loop signals on the state grid."""
     from rthm.cases import initial_tension, load_signal
     from rthm.runtime.evaluate import UNITS, baseline_signals, compute_kpis
+    from rthm.runtime.loop import on_model_time
     from rthm.runtime.result import RunResult
 
     files = sorted((out / "log").glob("run_*.mcap"))
@@ -70,9 +89,13 @@ def collect(out: Path, config: Config, case: str) -> Any:
         sig["horizon_sub"] = on_grid("predicted", "horizon_sub")
         sig["latency"] = on_grid("latency", "latency")
         sig["age"] = on_grid("latency", "age")
-        # the numerical mass as the actuation used it: the force reference's echo time
-        sig["x_N"] = on_grid("force_ref", "x_N")
-        sig["F_ext"] = on_grid("force_ref", "F_ext")
+        # the numerical mass at the model's time each output stands for: the echoed sample
+        # time plus the horizon_sub that sample was predicted by (SubstructureOutput)
+        t_model = model_times(streams.get("force_ref"), streams.get("predicted"))
+        for name in ("x_N", "F_ext"):
+            ref = streams.get("force_ref")
+            sig[name] = np.full(t.size, np.nan) if ref is None or name not in ref else \
+                on_model_time(t, t_model, ref[name])
     for name, values in sig.items():  # hold the last value over lost samples
         if name != "t" and np.isnan(values).any() and not np.isnan(values).all():
             valid = ~np.isnan(values)

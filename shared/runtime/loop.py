@@ -203,6 +203,41 @@ class Estimation:
         )
 
 
+@dataclass(frozen=True)
+class SubstructureOutput:
+    """One step of the numerical substructure, for the sample at ``t_sample``.
+
+    The model is driven by the position predicted ``horizon_sub`` ahead, so what it computes
+    stands for the model's time ``t_model = t_sample + horizon_sub``: the force F_N that the
+    actuation is to apply then, the numerical mass's position then (the state the output came
+    from, before the update) and the external force then. Logged against rig time, ``x_N``
+    and ``F_ext`` are put at ``t_model`` (:func:`on_model_time`), where the coupled structure
+    (the baseline) has them.
+    """
+
+    force: float  # F_N (5.2), the force reference [N]
+    F_ext: float  # external force on the numerical mass at t_model (model scale) [N]; nan
+    # outside hybrid mode
+    x_N: float  # numerical mass position at t_model (model scale) [m]
+    t_model: float  # [s]
+
+
+def on_model_time(t: np.ndarray, t_model: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """``values`` computed for the model times ``t_model`` (in any order), at the rig times
+    ``t``: linear between outputs, the first one held before them and the last after them; of
+    outputs for one model time, the first. With no finite output, nan."""
+    t_model = np.asarray(t_model, dtype=float)
+    values = np.asarray(values, dtype=float)
+    keep = np.isfinite(t_model) & np.isfinite(values)
+    t_model, values = t_model[keep], values[keep]
+    if t_model.size == 0:
+        return np.full(np.shape(t), np.nan)
+    order = np.argsort(t_model, kind="stable")
+    t_model, values = t_model[order], values[order]
+    first = np.concatenate(([True], np.diff(t_model) > 0.0))
+    return np.interp(t, t_model[first], values[first])
+
+
 class NumericalSubstructure:
     """The numerical substructure at the boundary: Froude scaling and fixed-step stepping.
 
@@ -227,13 +262,14 @@ class NumericalSubstructure:
         self.last_t: float | None = None
 
     def position(self) -> float:
+        """The numerical mass's position in the state held (after the last step) [m]."""
         return float(self.scale.length_to_model(float(self.x[0])))
 
     def load(self, t: float) -> float:
         return float(load_signal(self.config, np.array([t]))[0])
 
-    def step(self, t_sample: float, x_pred: float, horizon_sub: float) -> tuple[float, float]:
-        """(force reference [N], F_ext [N]) for the sample at ``t_sample``.
+    def step(self, t_sample: float, x_pred: float, horizon_sub: float) -> SubstructureOutput:
+        """The output for the sample at ``t_sample`` (:class:`SubstructureOutput`).
 
         Hybrid: the model advances one period per sample (several after a lost one, input
         held) driven by the predicted position, with F_ext taken ``horizon_sub`` ahead, and
@@ -241,15 +277,19 @@ class NumericalSubstructure:
         ``t_sample``.
         """
         if self.mode != "hybrid":
-            return self.load(t_sample), math.nan
-        F_ext = self.load(t_sample + horizon_sub)
+            return SubstructureOutput(self.load(t_sample), math.nan, math.nan, t_sample)
+        t_model = t_sample + horizon_sub
+        F_ext = self.load(t_model)
         steps = 1 if self.last_t is None else max(1, round((t_sample - self.last_t) / self.period))
         u = np.array([self.scale.force(F_ext), self.scale.length(x_pred), self.g])
         y = np.zeros(1)
+        x_N = self.position()
         for _ in range(steps):
+            x_N = self.position()  # the state the output comes from
             self.x, y = self.model.step(self.x, u)
         self.last_t = t_sample
-        return float(self.scale.force_to_model(float(y[0]))), F_ext
+        return SubstructureOutput(float(self.scale.force_to_model(float(y[0]))), F_ext, x_N,
+                                  t_model)
 
 
 @dataclass(frozen=True)

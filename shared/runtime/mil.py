@@ -43,7 +43,13 @@ from rthm.config import Config
 from rthm.rig.interface import MotorBackend
 from rthm.rig.virtual import VirtualRig
 from rthm.runtime.evaluate import UNITS, baseline_signals, compute_kpis
-from rthm.runtime.loop import Estimation, NumericalSubstructure, ReferenceBuffer, Sensing
+from rthm.runtime.loop import (
+    Estimation,
+    NumericalSubstructure,
+    ReferenceBuffer,
+    Sensing,
+    on_model_time,
+)
 from rthm.runtime.result import RunResult
 from rthm.runtime.supervisor import SAFE_HOLD, STALENESS, Supervisor
 
@@ -149,7 +155,9 @@ def run(
     sig = {"t": t}
     sig.update({name: np.full(n, np.nan) for name in names})
 
-    force_ref, ref_t, x_N, F_ext = tension0, 0.0, sub.position(), math.nan
+    force_ref, ref_t = tension0, 0.0
+    # the substructure's outputs as the rig side receives them: (t_model, x_N, F_ext)
+    outputs: list[tuple[float, float, float]] = []
     refs = ReferenceBuffer(T, window=c.predictor.latency_window)
     report_every = max(1, n // 200)
     for k in range(n):
@@ -184,11 +192,12 @@ def run(
             for arrival, e in up.receive_timed(tk):
                 if not link_up or (sub.last_t is not None and e.t <= sub.last_t):
                     continue  # lost with the link; stale or duplicate: the newest wins
-                F_N, fext = sub.step(e.t, e.x_pred, e.horizon_sub)
-                down.send(arrival, (e.t, F_N, sub.position(), fext))
-            for arrival, (t_echo, F_N, xn, fext) in down.receive_timed(tk):
+                out = sub.step(e.t, e.x_pred, e.horizon_sub)
+                down.send(arrival, (e.t, out))
+            for arrival, (t_echo, out) in down.receive_timed(tk):
                 if link_up:
-                    refs.add(t_echo, arrival, F_N, (xn, fext))
+                    refs.add(t_echo, arrival, out.force, None)
+                    outputs.append((out.t_model, out.x_N, out.F_ext))
             # started once a reference is in, as the launcher starts a test whose references
             # flow while it is armed; with none by the staleness limit, started all the same
             # (the supervisor then finds it stale, as the service would)
@@ -198,21 +207,19 @@ def run(
             supervisor.watch(tk, None if newest is None else (newest[0], newest[1]))
             chosen = refs.at(tk) if supervisor.state == "running" else None
             if chosen is not None:
-                ref_t, force_ref, (x_N, F_ext) = chosen.t_echo, chosen.force, chosen.extra
+                ref_t, force_ref = chosen.t_echo, chosen.force
             newest = refs.newest
             age = tk - ref_t  # on the rig clock: state time minus the echoed time
             estimation.update_latency(age)
             sig["latency"][k] = newest[1] - newest[0] if newest is not None else math.nan
             sig["age"][k] = age
-            sig["x_N"][k] = x_N
-            sig["F_ext"][k] = F_ext
             sig["horizon_sub"][k] = est.horizon_sub
             force_ff = force_ref
         elif mode in ("force_tracking", "decay"):
             if supervisor.state == "armed":
                 supervisor.control("start", tk)
             supervisor.watch(tk, (tk, tk))  # the load case is computed right here
-            force_ref, _ = sub.step(tk, est.x_pred, est.horizon_sub)
+            force_ref = sub.step(tk, est.x_pred, est.horizon_sub).force
             force_ff = math.nan  # the supervisor's stage predicts it (12.1.3)
         else:
             force_ref = force_ff = math.nan
@@ -262,6 +269,13 @@ def run(
     if end < n:
         t = t[:end]
         sig = {name: v[:end] for name, v in sig.items()}
+    if mode == "hybrid":  # at the model time each output stands for
+        model = np.array(outputs).reshape(-1, 3)
+        if model.size:
+            sig["x_N"] = on_model_time(t, model[:, 0], model[:, 1])
+            sig["F_ext"] = on_model_time(t, model[:, 0], model[:, 2])
+        else:  # no reference came back: the model never moved
+            sig["x_N"] = np.full(t.size, sub.position())
         if progress is not None:
             progress(1.0)
     wall = time.perf_counter() - wall0

@@ -126,8 +126,10 @@ STREAMS: dict[str, Stream] = {
                "`t` of the `predicted` sample it was computed from", (
             _f("force_ref", "N", "force of the numerical substructure on the physical mass",
                -1e4, 1e4),
-            _f("x_N", "m", "numerical mass position (model scale)", -1e6, 1e6),
-            _f("F_ext", "N", "external force on the numerical mass (model scale)", -1e6, 1e6),
+            _f("x_N", "m", "numerical mass position (model scale) at the model's time "
+               "t + horizon_sub of the sample t", -1e6, 1e6),
+            _f("F_ext", "N", "external force on the numerical mass (model scale) at the "
+               "model's time t + horizon_sub", -1e6, 1e6),
         ), reliable=True),
         Stream("motor_cmd", "actuation", "motor angle target for the motion controller", (
             _f("angle", "rad", "absolute output-shaft target", -1e6, 1e6),
