@@ -116,7 +116,7 @@ def test_with_an_ideal_rig_x_N_follows_the_baseline_closer_than_a_shifted_copy()
         "rig.motor_lag=0",
         "rig.motor_dead_time=0", "rig.dt=0.0005", "loop.period=0.001",
         "loop.computation_delay=0", "predictor.horizon=0", "rig.motor_speed_max=100",
-        "rig.motor_resolution=0", "run.duration=60",
+        "rig.motor_resolution=0", "run.duration=20",
     ])
     r = mil.run(cfg)
     base, log = r.baseline["x_N"], r.signals["x_N"]

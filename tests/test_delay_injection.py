@@ -28,7 +28,6 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,8 +37,6 @@ import numpy as np
 import pytest
 
 from rthm.cases import resolve
-from rthm.tools.delayproxy import DelayProxy
-from rthm.transport.bus import read_epoch
 
 pytestmark = pytest.mark.zenoh
 # the tests that share the stepped run: one worker, one run
@@ -148,13 +145,61 @@ class Run:
     proxy_late: dict[str, float]
 
 
-def rig_epoch(out_rig: Path, stop: threading.Event) -> float | None:
-    """The rig clock's epoch, as the rig host's launcher gives it to its services."""
-    while not stop.wait(0.05):
-        epoch = read_epoch(out_rig / "services" / "epoch.json", "")
-        if epoch is not None:
-            return epoch
-    return None
+# the proxy in a process of its own at the loop's real-time priority: in the test's worker,
+# beside other launches' real-time services, its thread once stalled past the staleness limit
+PROXY = """
+import json, sys, threading, time
+from pathlib import Path
+from rthm.tools.delayproxy import DelayProxy
+from rthm.transport.bus import read_epoch
+router, delay, epoch_file = int(sys.argv[1]), float(sys.argv[2]), Path(sys.argv[3])
+schedule = json.loads(sys.argv[4])
+stop = threading.Event()
+with DelayProxy(("127.0.0.1", 0), ("127.0.0.1", router), delay=delay) as proxy:
+    def switch():
+        epoch = None
+        while epoch is None and not stop.wait(0.05):
+            epoch = read_epoch(epoch_file, "")
+        for t, d in schedule:
+            if epoch is None or stop.wait(max(0.0, epoch + t - time.monotonic())):
+                return
+            proxy.delay = d
+    threading.Thread(target=switch, daemon=True).start()
+    print(proxy.port, flush=True)
+    sys.stdin.read()  # until the test closes it
+    stop.set()
+    print(json.dumps({"bytes": [proxy.bytes_up, proxy.bytes_down], "late": proxy.lateness()}))
+"""
+
+
+def start_proxy(router: int, delay: float, epoch_file: Path,
+                schedule: tuple[tuple[float, float], ...]) -> tuple[subprocess.Popen[str], int]:
+    """A :class:`DelayProxy` to ``router`` in its own process; ``schedule`` changes its delay
+    at the given rig times (read from ``epoch_file`` once the launcher writes it)."""
+    proc = subprocess.Popen(
+        [sys.executable, "-c", PROXY, str(router), repr(delay), str(epoch_file),
+         json.dumps(schedule)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE, text=True,
+        preexec_fn=(lambda: os.sched_setscheduler(0, os.SCHED_FIFO,
+                                                  os.sched_param(PRIORITY)))
+        if PRIORITY else None)
+    assert proc.stdout is not None
+    line = proc.stdout.readline()
+    if not line.strip().isdigit():
+        proc.kill()
+        raise AssertionError(f"the proxy did not start: {line}{proc.communicate()[1]}")
+    return proc, int(line)
+
+
+def stop_proxy(proc: subprocess.Popen[str]) -> dict[str, Any]:
+    """The proxy's bytes moved and lateness, once it has ended."""
+    try:
+        out, err = proc.communicate(input="", timeout=15.0)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
+    assert proc.returncode == 0, err
+    return dict(json.loads(out.strip().splitlines()[-1]))
 
 
 def run_case(tmp: Path, tag: str, delay: float, *, fixed: float | None = None,
@@ -165,21 +210,12 @@ def run_case(tmp: Path, tag: str, delay: float, *, fixed: float | None = None,
     router = free_port()
     out_rig, out_model = tmp / f"{tag}_rig", tmp / f"{tag}_model"
     t0 = time.monotonic()
-    stop = threading.Event()
-    with DelayProxy(("127.0.0.1", 0), ("127.0.0.1", router), delay=delay) as proxy:
-
-        def switch() -> None:
-            epoch = rig_epoch(out_rig, stop)
-            for t, d in schedule:
-                if epoch is None or stop.wait(max(0.0, epoch + t - time.monotonic())):
-                    return
-                proxy.delay = d
-
-        switcher = threading.Thread(target=switch, daemon=True)
-        switcher.start()
+    proxy, proxy_port = start_proxy(router, delay, out_rig / "services" / "epoch.json",
+                                    schedule)
+    try:
         dep = write_deployment(tmp / f"{tag}.toml", rig=f"delay{os.getpid()}",
                                hub=f"tcp/127.0.0.1:{router}",
-                               model_connect=f"tcp/127.0.0.1:{proxy.port}")
+                               model_connect=f"tcp/127.0.0.1:{proxy_port}")
         common = ["--case", "hybrid_case1", "--duration", str(duration), "--startup",
                   str(STARTUP), "--no-report", "--set", f"load.t0={STEP_AT!r}"]
         if fixed is not None:  # both hosts: the launcher refuses a host of another config
@@ -210,20 +246,20 @@ def run_case(tmp: Path, tag: str, delay: float, *, fixed: float | None = None,
             _, rig_err = rig.communicate(timeout=STARTUP + duration + 90.0)
             _, model_err = model.communicate(timeout=30.0)
         finally:
-            stop.set()
-            switcher.join()
             for p in (model, rig):
                 if p is not None:
                     end(p)
         assert rig.returncode == 0 and model.returncode == 0, (
             f"rig launcher: {diagnostics(out_rig, rig, rig_err)}\n"
             f"model launcher: {diagnostics(out_model, model, model_err)}")
-        bytes_moved = (proxy.bytes_up, proxy.bytes_down)
-        late = proxy.lateness()
+    finally:
+        figures = stop_proxy(proxy)
+    bytes_moved = (int(figures["bytes"][0]), int(figures["bytes"][1]))
+    late = {k: float(v) for k, v in figures["late"].items()}
     kpis = json.loads((out_rig / "kpis.json").read_text())
     table = np.genfromtxt(out_rig / "timeseries.csv", delimiter=",", names=True)
     series = {k: np.asarray(table[k], dtype=float)
-              for k in ("t", "latency", "age", "horizon", "horizon_sub", "x_P")}
+              for k in ("t", "latency", "age", "horizon", "horizon_sub", "x_P", "F_ext")}
     return Run(delay, fixed is not None, kpis, series, time.monotonic() - t0, bytes_moved, late)
 
 
@@ -300,6 +336,21 @@ def test_round_trip_grows_by_twice_the_delay_stepped_in_one_run(stepped: Run,
     launches it wanders by a few ms."""
     steps = step_medians(stepped)
     assert steps[DELAYS.index(delay)] - steps[0] == pytest.approx(2 * delay, abs=BEHAVIOUR)
+
+
+@STEPPED
+def test_the_logged_external_force_is_the_load_at_its_own_time(stepped: Run) -> None:
+    """The log puts F_ext at the model time it was computed for (the sample time plus the
+    substructure's horizon, 65-115 ms here): the load case at every row but at most one, the
+    row beside the step that interpolation puts between the levels."""
+    from rthm.cases import load_signal
+
+    _, cfg = resolve("hybrid_case1", [f"load.t0={STEP_AT!r}"])
+    t = stepped.series["t"]
+    err = np.abs(stepped.series["F_ext"] - load_signal(cfg, t))
+    wrong = np.flatnonzero((err > 1e-6) & (t > 1.0))
+    assert wrong.size <= 1, t[wrong]
+    assert all(abs(t[i] - STEP_AT) <= cfg.loop.period + 1e-9 for i in wrong)
 
 
 @pytest.mark.bench
