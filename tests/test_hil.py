@@ -55,13 +55,21 @@ def hardware_table(tmp: Path, **extra: object) -> str:
     return "\n".join(lines) + "\n"
 
 
-def deployment(tmp: Path, port: int) -> Path:
+def deployment(tmp: Path, port: int, **extra: object) -> Path:
     """deploy/local.toml with another hub port and a [hardware] table: nothing else."""
     text = (ROOT / "deploy" / "local.toml").read_text()
     text = text.replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{port}")
     path = tmp / "hardware.toml"
-    path.write_text(text + "\n" + hardware_table(tmp))
+    path.write_text(text + "\n" + hardware_table(tmp, **extra))
     return path
+
+
+# Case I's run, which must finish: the emulated lines' timeouts at 0.5 s, not the rig's 0.1 and
+# 0.2 s. Beside another launch's start-up (services at SCHED_FIFO opening their sessions), the
+# kernel's pseudo-terminal workers, of normal priority, once went 0.2 s without a turn, and
+# the front-end's frames with them: an artefact of the stand-in on a 2-core machine, not of a
+# rig. The fault tests keep the rig's timeouts.
+PATIENT = {"sensor_timeout": 0.5, "motor_timeout": 0.5}
 
 
 def emulate(tmp: Path, *extra: str, priority: int = LOOP_PRIORITY) -> subprocess.Popen[str]:
@@ -89,10 +97,10 @@ def stop(proc: subprocess.Popen[str]) -> str:
     return err
 
 
-def launch(tmp: Path, out: Path, duration: float,
-           priority: int = LOOP_PRIORITY) -> subprocess.CompletedProcess[str]:
+def launch(tmp: Path, out: Path, duration: float, priority: int = LOOP_PRIORITY,
+           **hardware: object) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [*RTHM, "launch", str(deployment(tmp, free_port())), "--case", "hybrid_case1",
+        [*RTHM, "launch", str(deployment(tmp, free_port(), **hardware)), "--case", "hybrid_case1",
          "--duration", str(duration), "--startup", str(STARTUP), "--out", str(out),
          *loop_priority(priority)],
         capture_output=True, text=True, timeout=240)
@@ -103,7 +111,7 @@ def hil_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
     tmp = tmp_path_factory.mktemp("hil")
     emulator = emulate(tmp, priority=QUALITY_PRIORITY)
     try:
-        run = launch(tmp, tmp / "run", 30.0, QUALITY_PRIORITY)
+        run = launch(tmp, tmp / "run", 30.0, QUALITY_PRIORITY, **PATIENT)
     finally:
         emulator_err = stop(emulator)
     return {"run": run, "out": tmp / "run", "tmp": tmp, "emulator": emulator_err}
