@@ -91,6 +91,15 @@ CASES: dict[str, Case] = {
             substructure__f0_N=0.2, predictor__horizon=0.046,
         ),
         _case(
+            "hybrid_two_body",
+            "hybrid test of a two-body numerical substructure: Case I's 3 N step on the first "
+            "body (0.5 kg, 0.1 Hz), a second body of 0.25 kg hung from it (0.3 Hz); three "
+            "coupled modes",
+            run__mode="hybrid", run__duration=200.0, load__kind="step", load__amplitude=3.0,
+            substructure__kind="two_body", substructure__f0_N=0.1, substructure__m_2=0.25,
+            substructure__f0_2=0.3, predictor__horizon=0.046,
+        ),
+        _case(
             "hybrid_sea_state",
             "hybrid test under irregular JONSWAP forcing on the numerical mass "
             "(Hs 2 N, Tp 8 s)",
@@ -157,7 +166,7 @@ def initial_tension(config: Config) -> float:
         s = config.substructure
         scale = FroudeScale(s.scale)
         # at rest with F_ext = offset: F_N = m_N g + F_ext (full scale) holds the physical mass
-        return float(scale.force_to_model(s.m_N * s.g + scale.force(config.load.offset)))
+        return float(scale.force_to_model(s.hanging_mass * s.g + scale.force(config.load.offset)))
     if mode in ("force_tracking", "decay"):
         return float(load_signal(config, np.zeros(1))[0])
     return 0.0

@@ -227,6 +227,19 @@ class SubstructureConfig:
     g: float = _p(9.81, "m/s^2", "gravity on the numerical mass (5.1)", lo=0.0)
     scale: float = _p(1.0, "-", "Froude ratio: the numerical model runs in full scale with "
                       "m_N, f0_N given in full scale when > 1 (4.1.5.1)", lo=0.0, lo_open=True)
+    kind: str = _p("msd", "-", "numerical model (rthm.blocks.models): msd, the thesis' "
+                   "mass-spring-damper (5.1); two_body, a second body (m_2) hung from m_N on a "
+                   "spring of its own", choices=("msd", "two_body"))
+    m_2: float = _p(0.25, "kg", "two_body: the second body's mass", lo=0.0, lo_open=True)
+    f0_2: float = _p(0.3, "Hz", "two_body: natural frequency of the second body on its spring "
+                     "to the first, sqrt(k_2/m_2)/2pi", lo=0.0, lo_open=True)
+    zeta_2: float = _p(0.002, "-", "two_body: damping ratio of the second body", lo=0.0,
+                       hi=10.0)
+
+    @property
+    def hanging_mass(self) -> float:
+        """The numerical mass the physical one holds at rest [kg] (full scale)."""
+        return self.m_N + self.m_2 if self.kind == "two_body" else self.m_N
 
 
 @dataclass(frozen=True)
@@ -659,11 +672,12 @@ def _check_reference(c: Config) -> None:
         s = c.substructure
         scale = FroudeScale(s.scale)
         # at rest F_N = m_N g + F_ext (full scale) holds the physical mass; in model scale:
-        tension = float(scale.force_to_model(s.m_N * s.g + scale.force(c.load.offset)))
+        tension = float(scale.force_to_model(s.hanging_mass * s.g + scale.force(c.load.offset)))
         ld = c.load
         swing = abs(ld.amplitude) if ld.kind in ("step", "sine", "chirp") else \
             ld.hs if ld.kind == "jonswap" else 0.0
-        peak = float(scale.force_to_model(s.m_N * s.g + scale.force(abs(ld.offset) + swing)))
+        peak = float(scale.force_to_model(s.hanging_mass * s.g
+                                          + scale.force(abs(ld.offset) + swing)))
         if peak > LOAD_SANITY * ctl.force_max:
             # a load that saturates the force window is a stress test (the controller clips
             # it); one ten times beyond it is a typing error, not a test

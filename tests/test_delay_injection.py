@@ -35,12 +35,16 @@ from typing import Any
 
 import numpy as np
 import pytest
+from test_distributed import QUALITY_PRIORITY
 
 from rthm.cases import resolve
 
 pytestmark = pytest.mark.zenoh
-# the tests that share the stepped run: one worker, one run
-STEPPED = pytest.mark.xdist_group("delay-stepped")
+# the tests that share the stepped run: one worker, one run, and with the tests that judge the
+# loop (test_distributed.QUALITY), its loop above the other launches': at their priority,
+# beside two launches, its round trip rose to 150-440 ms for a second and the actuation went
+# safe on a stale reference
+STEPPED = pytest.mark.xdist_group("quality")
 
 RTHM = [sys.executable, "-m", "rthm.cli"]
 DURATION = 34.0  # s of rig time per run
@@ -173,7 +177,8 @@ with DelayProxy(("127.0.0.1", 0), ("127.0.0.1", router), delay=delay) as proxy:
 
 
 def start_proxy(router: int, delay: float, epoch_file: Path,
-                schedule: tuple[tuple[float, float], ...]) -> tuple[subprocess.Popen[str], int]:
+                schedule: tuple[tuple[float, float], ...],
+                priority: int) -> tuple[subprocess.Popen[str], int]:
     """A :class:`DelayProxy` to ``router`` in its own process; ``schedule`` changes its delay
     at the given rig times (read from ``epoch_file`` once the launcher writes it)."""
     proc = subprocess.Popen(
@@ -181,8 +186,8 @@ def start_proxy(router: int, delay: float, epoch_file: Path,
          json.dumps(schedule)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
         stderr=subprocess.PIPE, text=True,
         preexec_fn=(lambda: os.sched_setscheduler(0, os.SCHED_FIFO,
-                                                  os.sched_param(PRIORITY)))
-        if PRIORITY else None)
+                                                  os.sched_param(priority)))
+        if priority else None)
     assert proc.stdout is not None
     line = proc.stdout.readline()
     if not line.strip().isdigit():
@@ -203,15 +208,17 @@ def stop_proxy(proc: subprocess.Popen[str]) -> dict[str, Any]:
 
 
 def run_case(tmp: Path, tag: str, delay: float, *, fixed: float | None = None,
-             duration: float = DURATION, schedule: tuple[tuple[float, float], ...] = ()) -> Run:
+             duration: float = DURATION, schedule: tuple[tuple[float, float], ...] = (),
+             priority: int = PRIORITY) -> Run:
     """One Case I run through a proxy adding ``delay`` each way; ``schedule`` changes the
     delay at the given rig times: ((t, delay), ...); ``fixed``: the horizon fixed at
-    ``predictor.horizon`` + this latency instead of adapting."""
+    ``predictor.horizon`` + this latency instead of adapting; the loop, the substructure and
+    the proxy at SCHED_FIFO ``priority`` (0: the normal scheduler)."""
     router = free_port()
     out_rig, out_model = tmp / f"{tag}_rig", tmp / f"{tag}_model"
     t0 = time.monotonic()
     proxy, proxy_port = start_proxy(router, delay, out_rig / "services" / "epoch.json",
-                                    schedule)
+                                    schedule, priority)
     try:
         dep = write_deployment(tmp / f"{tag}.toml", rig=f"delay{os.getpid()}",
                                hub=f"tcp/127.0.0.1:{router}",
@@ -222,11 +229,13 @@ def run_case(tmp: Path, tag: str, delay: float, *, fixed: float | None = None,
             common += ["--set", f"predictor.fixed_latency={fixed!r}",
                        "--set", "predictor.adaptive=false"]
         sets: list[str] = []
-        if PRIORITY:
+        if priority:
             # the rig-side loop at a real-time priority: a stalled host (the logger's fsync,
             # the other tests' leftovers) otherwise jolts the 0.52 Hz mode now and then
             sets += [a for s in ("rig", "sensing", "estimation", "actuation")
-                     for a in ("--service-set", f"{s}.priority={PRIORITY}")]
+                     for a in ("--service-set", f"{s}.priority={priority}")]
+            # the logger, whose reliable streams the loop's publishers wait for, just below
+            sets += ["--service-set", f"logger.priority={priority - 5}"]
         rig = subprocess.Popen([*RTHM, "launch", str(dep), "--host", "rig", "--out",
                                 str(out_rig), *common, *sets],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -238,7 +247,7 @@ def run_case(tmp: Path, tag: str, delay: float, *, fixed: float | None = None,
             # for these 2 cores, and here that contention is largest with no added delay
             # (the reply comes back while the rig side is busy), which made the measured
             # extra round trip come out 0.3-1.3 ms short of twice the injected delay
-            model_sets = ["--service-set", f"substructure.priority={PRIORITY}"] if PRIORITY \
+            model_sets = ["--service-set", f"substructure.priority={priority}"] if priority \
                 else []
             model = subprocess.Popen([*RTHM, "launch", str(dep), "--host", "model", "--out",
                                       str(out_model), *common, *model_sets],
@@ -280,7 +289,8 @@ def stepped(tmp_path_factory: pytest.TempPathFactory) -> Run:
     """One run whose delay each way is stepped through DELAYS at run time."""
     run = run_case(tmp_path_factory.mktemp("delay_stepped"), "steps", 0.0,
                    duration=FIRST_BLOCK + STEP * (len(DELAYS) - 1),
-                   schedule=tuple(zip(step_starts(), DELAYS, strict=True)))
+                   schedule=tuple(zip(step_starts(), DELAYS, strict=True)),
+                   priority=QUALITY_PRIORITY)
     steps = step_medians(run)
     print(f"\none run, delay stepped at {step_starts()} s (median of each block's last "
           f"{WINDOW:g} s):")

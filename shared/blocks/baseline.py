@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import eigh
 
-from .substructure import discretize_zoh
+from .substructure import LinearSubstructure, discretize_zoh
 
 
 def simulate_lti(
@@ -154,6 +154,95 @@ class CoupledBaseline:
             "v_N": v_N,
             "F_N": self.k_N * (x_N - x_P),  # (5.2)
         }
+
+
+@dataclass(frozen=True, kw_only=True)
+class LinearCoupledBaseline:
+    """The physical mass-spring-damper coupled to any numerical substructure, all numerical.
+
+    The substructure is a :class:`~rthm.blocks.substructure.LinearSubstructure` with inputs
+    ``[F_ext, x_P, g]`` and output F_N, the force on the physical mass (5.2), as the hybrid
+    test runs it; here it is closed on the physical mass instead of the rig::
+
+        m_P ẍ_P = −k_P x_P − b_P ẋ_P + F_N,      F_N = C z + D [F_ext, x_P, g]
+        ż       = A z + B [F_ext, x_P, g]
+
+    State ``[x_P, v_P, z…]``, inputs ``[F_ext, g]``. For the thesis substructure this is
+    :class:`CoupledBaseline`.
+
+    Parameters
+    ----------
+    substructure : the numerical model (in the scale of the physical one).
+    m_P, k_P, b_P : physical mass [kg], stiffness [N/m], damping [N s/m].
+    g : gravity [m/s²].
+    dt : sample period [s].
+    """
+
+    substructure: LinearSubstructure
+    m_P: float
+    k_P: float
+    b_P: float
+    g: float
+    dt: float
+
+    def __post_init__(self) -> None:
+        for name in ("m_P", "k_P", "dt"):
+            _positive(f"baseline.{name}", getattr(self, name))
+        _non_negative("baseline.b_P", self.b_P)
+        if not math.isfinite(self.g):
+            raise ValueError(f"baseline.g must be finite (got {self.g})")
+        sub = self.substructure
+        if sub.n_inputs != 3 or sub.n_outputs != 1:
+            raise ValueError("the substructure must take [F_ext, x_P, g] and give F_N "
+                             f"(got {sub.n_inputs} inputs, {sub.n_outputs} outputs)")
+
+    def state_space(self) -> tuple[np.ndarray, np.ndarray]:
+        """Continuous ``(A, B)`` for state ``[x_P, v_P, z…]`` and inputs ``[F_ext, g]``."""
+        sub = self.substructure
+        n = sub.n_states
+        Cn, Dn = sub.C[0], sub.D[0]
+        A = np.zeros((2 + n, 2 + n))
+        A[0, 1] = 1.0
+        A[1, 0] = (-self.k_P + Dn[1]) / self.m_P
+        A[1, 1] = -self.b_P / self.m_P
+        A[1, 2:] = Cn / self.m_P
+        A[2:, 0] = sub.B[:, 1]
+        A[2:, 2:] = sub.A
+        B = np.zeros((2 + n, 2))
+        B[1] = [Dn[0] / self.m_P, Dn[2] / self.m_P]
+        B[2:, 0], B[2:, 1] = sub.B[:, 0], sub.B[:, 2]
+        return A, B
+
+    def natural_frequencies(self) -> np.ndarray:
+        """The coupled modes' frequencies [Hz], ascending: ``|λ|/2π`` of each oscillating
+        eigenvalue pair of the state matrix (the undamped frequency of a lightly damped
+        mode)."""
+        lam = np.linalg.eigvals(self.state_space()[0])
+        return np.sort(np.abs(lam[lam.imag > 0.0])) / (2 * math.pi)
+
+    def equilibrium(self, F_ext: float) -> np.ndarray:
+        """State at rest under constant ``F_ext`` [N]."""
+        A, B = self.state_space()
+        return np.asarray(np.linalg.solve(A, -(B @ np.array([F_ext, self.g]))), dtype=float)
+
+    def simulate(self, F_ext: np.ndarray, x0: np.ndarray) -> dict[str, np.ndarray]:
+        """Response to ``F_ext`` [N] sampled at ``dt`` and held, from state ``x0``: ``"x_P"``,
+        ``"v_P"``, each body's position ``"x_N"``, ``"x_N2"``, … (every second state of the
+        substructure) and ``"F_N"`` [N], value at each sample before that sample's update."""
+        F_ext = np.asarray(F_ext, dtype=float)
+        if F_ext.ndim != 1:
+            raise ValueError(f"F_ext must be 1-D (got shape {F_ext.shape})")
+        A, B = self.state_space()
+        u = np.column_stack([F_ext, np.full_like(F_ext, self.g)])
+        states = simulate_lti(A, B, u, x0, self.dt)
+        sub = self.substructure
+        z = states[:, 2:]
+        inputs = np.column_stack([F_ext, states[:, 0], np.full_like(F_ext, self.g)])
+        out = {"x_P": states[:, 0], "v_P": states[:, 1],
+               "F_N": z @ sub.C[0] + inputs @ sub.D[0]}
+        for i in range(0, sub.n_states, 2):
+            out["x_N" if i == 0 else f"x_N{i // 2 + 1}"] = z[:, i]
+        return out
 
 
 def ideal_force_response(

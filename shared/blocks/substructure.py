@@ -1,7 +1,8 @@
 """Numerical substructure: any LTI state-space model, discretised exactly with a zero-order hold.
 
 The thesis substructure is the lower mass-spring-damper of Fig. 5.1a, eq. (5.1)-(5.2) [5.2];
-:func:`mass_spring_damper` builds it, :class:`LinearSubstructure` is the plug-in point for others.
+:func:`mass_spring_damper` builds it, :func:`two_body` a second body hung from it, and
+:class:`LinearSubstructure` is the plug-in point for others (by name: :mod:`rthm.blocks.models`).
 """
 
 from __future__ import annotations
@@ -110,6 +111,13 @@ class LinearSubstructure:
     def n_outputs(self) -> int:
         return int(self.C.shape[0])
 
+    def equilibrium(self, u: np.ndarray) -> np.ndarray:
+        """The state at rest under the constant input ``u``: ``A x + B u = 0``."""
+        u = np.asarray(u, dtype=float)
+        if u.shape != (self.n_inputs,):
+            raise ValueError(f"u must have shape ({self.n_inputs},) (got {u.shape})")
+        return np.asarray(np.linalg.solve(self.A, -(self.B @ u)), dtype=float)
+
     def output(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Output at the current sample: ``y = C x + D u``."""
         x, u = self._check(x, u)
@@ -188,6 +196,45 @@ def mass_spring_damper(*, m_N: float, k_N: float, b_N: float, dt: float) -> Line
     A = np.array([[0.0, 1.0], [-k_N / m_N, -b_N / m_N]])
     B = np.array([[0.0, 0.0, 0.0], [1.0 / m_N, k_N / m_N, 1.0]])
     C = np.array([[k_N, 0.0]])  # F_N = k_N x_N − k_N x_P   (5.2)
+    D = np.array([[0.0, -k_N, 0.0]])
+    return LinearSubstructure(A=A, B=B, C=C, D=D, dt=dt)
+
+
+def two_body(*, m_N: float, k_N: float, b_N: float, m_2: float, k_2: float, b_2: float,
+             dt: float) -> LinearSubstructure:
+    """Two numerical bodies in series: the thesis' mass on its spring to the physical mass
+    (5.1), with a second body hung from it on a spring of its own (e.g. a moored pair).
+
+    State ``[x_N, v_N, x_2, v_2]`` [m, m/s, m, m/s], inputs ``[F_ext, x_P, g]`` [N, m, m/s²],
+    output ``F_N`` [N]; F_ext acts on the first body::
+
+        m_N ẍ_N = F_ext + m_N g − b_N ẋ_N − k_N (x_N − x_P) + k_2 (x_2 − x_N)
+        m_2 ẍ_2 =        m_2 g − b_2 ẋ_2 − k_2 (x_2 − x_N)
+        F_N     = k_N (x_N − x_P)   (force on the physical mass, 5.2)
+
+    Parameters
+    ----------
+    m_N, k_N, b_N : first body's mass [kg], its spring to the physical mass [N/m] and its
+        absolute damping [N s/m].
+    m_2, k_2, b_2 : second body's mass [kg], its spring to the first [N/m] and its absolute
+        damping [N s/m].
+    dt : sample period [s], > 0.
+    """
+    _check_msd(m_N, k_N, b_N)
+    for name, value, low in (("m_2", m_2, 0.0), ("k_2", k_2, 0.0)):
+        if not (math.isfinite(value) and value > low):
+            raise ValueError(f"substructure.{name} must be > 0 and finite (got {value})")
+    if not (math.isfinite(b_2) and b_2 >= 0):
+        raise ValueError(f"substructure.b_2 must be >= 0 and finite (got {b_2})")
+    A = np.array([
+        [0.0, 1.0, 0.0, 0.0],
+        [-(k_N + k_2) / m_N, -b_N / m_N, k_2 / m_N, 0.0],
+        [0.0, 0.0, 0.0, 1.0],
+        [k_2 / m_2, 0.0, -k_2 / m_2, -b_2 / m_2],
+    ])
+    B = np.array([[0.0, 0.0, 0.0], [1.0 / m_N, k_N / m_N, 1.0], [0.0, 0.0, 0.0],
+                  [0.0, 0.0, 1.0]])
+    C = np.array([[k_N, 0.0, 0.0, 0.0]])
     D = np.array([[0.0, -k_N, 0.0]])
     return LinearSubstructure(A=A, B=B, C=C, D=D, dt=dt)
 

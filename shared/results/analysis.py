@@ -21,6 +21,7 @@ from numpy.typing import ArrayLike
 
 from rthm.blocks.predictor import polynomial_weights
 from rthm.blocks.scaling import FroudeScale
+from rthm.runtime import models
 
 matplotlib.use("Agg")  # files only, no display
 import matplotlib.pyplot as plt
@@ -447,9 +448,7 @@ def analysis_summary(config: Mapping[str, Any]) -> dict[str, Any]:
         "damping_total": p.zeta_P + added,
         "stable": bool(p.zeta_P + added > 0.0),
         "horizon_stability_limit": horizon_limit,
-        "coupled_frequencies": [
-            float(f) for f in coupled_frequencies(m_P=p.m_P, k_P=k_P, m_N=p.m_N, k_N=k_N)
-        ],
+        "coupled_frequencies": _coupled_frequencies(config, p, k_P, k_N),
         "wheel_mass_mode": wheel_mass_mode(
             k_P=k_P, k_s=p.k_s, r=p.r, m_P=p.m_P, m_w_eff=p.J_w / p.r**2
         ),
@@ -458,6 +457,20 @@ def analysis_summary(config: Mapping[str, Any]) -> dict[str, Any]:
         "predictor_phase_error": [float(e) for e in phase_error],
         "tracking_bandwidth": _tracking_bandwidth(p),
     }
+
+
+def _coupled_frequencies(config: Mapping[str, Any], p: _Params, k_P: float,
+                         k_N: float) -> list[float]:
+    """The baseline's modes: (5.1) coupled to the physical mass, or the model
+    ``substructure.kind`` names (:mod:`rthm.runtime.models`)."""
+    sub = dict(config.get("substructure") or {})
+    if sub.get("kind", "msd") == "msd":
+        return [float(f) for f in coupled_frequencies(m_P=p.m_P, k_P=k_P, m_N=p.m_N, k_N=k_N)]
+    try:
+        table = models.table({k: v if k == "kind" else float(v) for k, v in sub.items()})
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"substructure: {exc}") from exc
+    return models.coupled_frequencies(table, m_P=p.m_P, k_P=k_P)
 
 
 def _bode_figure(p: _Params, path: Path) -> None:

@@ -16,17 +16,18 @@ from typing import Any
 import numpy as np
 
 from rthm.blocks import kpis, modes
-from rthm.blocks.baseline import CoupledBaseline, ideal_force_response
-from rthm.blocks.substructure import msd_coefficients
+from rthm.blocks.baseline import ideal_force_response
 from rthm.config import Config, ValidityConfig
 from rthm.rig.virtual import VirtualRig
+from rthm.runtime import models
 from rthm.runtime.result import RunResult
 
 # the SI unit of every signal a run or its baseline holds
 UNITS = {
     "t": "s", "force_ref": "N", "force_ff": "N", "force_meas": "N", "force_hat": "N",
     "force_true": "N", "theta_w": "rad", "theta_w_pred": "rad", "theta_M_cmd": "rad",
-    "theta_M": "rad", "x_P": "m", "x_P_hat": "m", "x_us": "m", "x_N": "m", "F_ext": "N",
+    "theta_M": "rad", "x_P": "m", "x_P_hat": "m", "x_us": "m", "x_N": "m", "x_N2": "m",
+    "F_ext": "N",
     "horizon": "s", "horizon_sub": "s", "latency": "s", "age": "s", "F_N": "N", "force": "N",
     "actuator_delay": "s",
 }
@@ -42,15 +43,11 @@ def baseline_signals(
     mode = c.run.mode
     if mode == "hybrid":
         s = c.substructure
-        lam = s.scale
-        # the baseline runs in model scale: Froude-scale the full-scale numerical parameters
-        m_N = s.m_N / lam**3
-        k_N, b_N = msd_coefficients(m_N, s.f0_N * math.sqrt(lam), s.zeta_N)
-        base = CoupledBaseline(m_P=rp.m_P, k_P=k_P, b_P=b_P, m_N=m_N, k_N=k_N, b_N=b_N,
-                               g=s.g, dt=T)
+        # the baseline runs in model scale: Froude-scaled numerical parameters
+        base = models.coupled_baseline(s, m_P=rp.m_P, k_P=k_P, b_P=b_P, g=s.g, dt=T)
         x0 = base.equilibrium(float(c.load.offset))
         out = base.simulate(ld, x0)
-        return {"t": t, "x_P": out["x_P"], "x_N": out["x_N"], "F_N": out["F_N"]}
+        return {"t": t, **{k: v for k, v in out.items() if k.startswith("x_") or k == "F_N"}}
     if mode == "free_decay" or rp.mass_fixed:
         if rp.mass_fixed:
             return {"t": t, "force": ld.copy(), "x_P": np.zeros_like(t)}
@@ -159,14 +156,8 @@ def compute_kpis(result: RunResult, *, k_P: float, rig: VirtualRig | None = None
         out["x_P_psd_peaks"] = kpis.psd_peaks(f, P, n=4, fmax=5.0)
         out["baseline_psd_peaks"] = kpis.psd_peaks(fb, Pb, n=4, fmax=5.0)
         if mode == "hybrid":
-            sub = cfg["substructure"]
-            rp = cfg["rig"]
-            lam = sub["scale"]
-            m_N = sub["m_N"] / lam**3
-            k_N = m_N * (2 * math.pi * sub["f0_N"] * math.sqrt(lam)) ** 2
-            base = CoupledBaseline(m_P=rp["m_P"], k_P=k_P, b_P=0.0, m_N=m_N, k_N=k_N,
-                                   b_N=0.0, g=0.0, dt=T)
-            freqs = [float(v) for v in base.natural_frequencies()]
+            freqs = models.coupled_frequencies(models.table(cfg["substructure"]),
+                                               m_P=cfg["rig"]["m_P"], k_P=k_P)
             out["coupled_frequencies"] = freqs
             ratios = kpis.psd_peak_ratios(f, P, Pb, freqs)
             out["psd_peak_ratios"] = ratios

@@ -20,10 +20,10 @@ from rthm.blocks.horizon import HorizonEstimator
 from rthm.blocks.observers import BiasObserver, ForceObserver
 from rthm.blocks.predictor import polynomial_weights, predict_general
 from rthm.blocks.scaling import FroudeScale
-from rthm.blocks.substructure import mass_spring_damper, msd_coefficients
 from rthm.cases import load_signal
 from rthm.config import Config
 from rthm.rig.interface import SensorFrame
+from rthm.runtime import models
 
 
 @dataclass(frozen=True)
@@ -251,14 +251,12 @@ class NumericalSubstructure:
         s = config.substructure
         self.period = config.loop.period
         self.scale = FroudeScale(s.scale)
-        k_N, b_N = msd_coefficients(s.m_N, s.f0_N, s.zeta_N)
-        self.k_N, self.g, self.m_N = k_N, s.g, s.m_N
-        self.model = mass_spring_damper(
-            m_N=s.m_N, k_N=k_N, b_N=b_N, dt=config.loop.period * math.sqrt(s.scale)
-        )
+        self.g = s.g
+        # full scale, at the model's time step (4.1.5.1); substructure.kind picks the model
+        self.model = models.build(s, config.loop.period * math.sqrt(s.scale))
         xf = self.scale.length(x_P0)
         Ff = self.scale.force(config.load.offset)
-        self.x = np.array([xf + (Ff + self.m_N * self.g) / k_N, 0.0])
+        self.x = models.rest_state(s, self.model, Ff, xf, self.g)
         self.last_t: float | None = None
 
     def position(self) -> float:
