@@ -92,11 +92,11 @@ CASES: dict[str, Case] = {
         ),
         _case(
             "hybrid_two_body",
-            "hybrid test of a two-body numerical substructure: Case I's 3 N step on the first "
-            "body (0.5 kg, 0.1 Hz), a second body of 0.25 kg hung from it (0.3 Hz); three "
-            "coupled modes",
-            run__mode="hybrid", run__duration=200.0, load__kind="step", load__amplitude=3.0,
-            substructure__kind="two_body", substructure__f0_N=0.1, substructure__m_2=0.25,
+            "hybrid test of a two-body numerical substructure: a 2 N step on the first body "
+            "(0.5 kg, 0.1 Hz), a second body of 0.1 kg hung from it (0.3 Hz); three coupled "
+            "modes",
+            run__mode="hybrid", run__duration=200.0, load__kind="step", load__amplitude=2.0,
+            substructure__kind="two_body", substructure__f0_N=0.1, substructure__m_2=0.1,
             substructure__f0_2=0.3, predictor__horizon=0.046,
         ),
         _case(

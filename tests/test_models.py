@@ -75,7 +75,8 @@ def test_two_body_hangs_as_statics_says() -> None:
     assert x[1] == x[3] == 0.0
     assert float(sub.output(x, np.array([F, 0.1, G]))[0]) == pytest.approx((m_N + m_2) * G + F)
     _, cfg = resolve("hybrid_two_body")
-    assert initial_tension(cfg) == pytest.approx((0.5 + 0.25) * G)
+    assert initial_tension(cfg) == pytest.approx((cfg.substructure.m_N + cfg.substructure.m_2)
+                                                 * G)
 
 
 def test_the_coupled_baseline_of_the_thesis_model_is_the_closed_form_one() -> None:
@@ -126,7 +127,7 @@ def test_a_two_body_hybrid_test_in_mil_has_three_modes_judged_against_its_baseli
     _, cfg = resolve("hybrid_two_body", ["run.duration=120"])
     r = mil.run(cfg)
     k = r.kpis
-    assert k["coupled_frequencies"] == pytest.approx([0.0802, 0.3721, 0.5287], abs=1e-4)
+    assert k["coupled_frequencies"] == pytest.approx([0.0901, 0.3313, 0.5287], abs=1e-4)
     modes = k["validity"]["modes"]
     assert [m["mode"] for m in modes] == [0, 1, 2]
     # the two low modes follow the baseline; the physical one is judged too

@@ -53,6 +53,9 @@ class RigState:
     tension: float
 
 
+US_MIN_RANGE = 0.02  # m: the HC-SR04's shortest distance (7.2.1)
+
+
 def _ar2_filter(e: np.ndarray, den: list[float], z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``y[k] = e[k] − den[1]·y[k−1] − den[2]·y[k−2]`` from the state ``z``, as
     ``scipy.signal.lfilter([1.0], den, e, zi=z)`` computes it (its transposed direct form II,
@@ -221,6 +224,7 @@ class VirtualRig:
         distance = p.us_distance - s.x + p.us_noise * rng_us.standard_normal()
         if rng_us.random() < p.us_outlier_prob:
             distance = 0.02 + rng_us.random() * max(distance - 0.02, 0.0)
+        distance = max(distance, US_MIN_RANGE)  # a mass closer than that reads as that
         force = s.tension + self._vib.at(round(s.t / p.dt)) if self.attached else 0.0
         voltage = cal.voltage(force) + p.bridge_noise * rng_force.standard_normal()
         res = p.motor_resolution
