@@ -35,16 +35,18 @@ from typing import Any
 
 import numpy as np
 import pytest
-from test_distributed import QUALITY_PRIORITY
+from test_distributed import LOOP_PRIORITY, QUALITY_PRIORITY
 
 from rthm.cases import resolve
 
 pytestmark = pytest.mark.zenoh
-# the tests that share the stepped run: one worker, one run, and with the tests that judge the
-# loop (test_distributed.QUALITY), its loop above the other launches': at their priority,
-# beside two launches, its round trip rose to 150-440 ms for a second and the actuation went
-# safe on a stale reference
-STEPPED = pytest.mark.xdist_group("quality")
+# the tests that share the stepped run: one worker, one run. Its loop runs above the other
+# launches' (STEPPED_PRIORITY) and below those that judge the loop's quality, with its logger
+# just below it: at the others' priority and with the logger on the normal scheduler, beside
+# two launches its round trip rose to 150-440 ms for a second and the actuation went safe on
+# a stale reference
+STEPPED = pytest.mark.xdist_group("delay-stepped")
+STEPPED_PRIORITY = (LOOP_PRIORITY + QUALITY_PRIORITY) // 2
 
 RTHM = [sys.executable, "-m", "rthm.cli"]
 DURATION = 34.0  # s of rig time per run
@@ -290,7 +292,7 @@ def stepped(tmp_path_factory: pytest.TempPathFactory) -> Run:
     run = run_case(tmp_path_factory.mktemp("delay_stepped"), "steps", 0.0,
                    duration=FIRST_BLOCK + STEP * (len(DELAYS) - 1),
                    schedule=tuple(zip(step_starts(), DELAYS, strict=True)),
-                   priority=QUALITY_PRIORITY)
+                   priority=STEPPED_PRIORITY)
     steps = step_medians(run)
     print(f"\none run, delay stepped at {step_starts()} s (median of each block's last "
           f"{WINDOW:g} s):")
