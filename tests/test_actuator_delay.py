@@ -5,8 +5,8 @@ virtual rig, and on the emulated hardware in real time at 9600 and 115200 baud w
 dead times of 10, 19 and 30 ms, where the reference is the emulator's own truth: the phase
 delay at the command's frequency between the commanded angle (at its sample time) and the
 true motor angle, from a least-squares sine fit (not the estimator's cross-correlation).
-``make test`` runs one pair of those experiments with a bound on behaviour (5 ms); every setting
-to its target (2 ms) is ``make bench``'s.
+``make test`` runs one of those experiments (115200 baud, 19 ms) with a bound on behaviour
+(5 ms); every setting to its target (2 ms) is ``make bench``'s.
 """
 
 from __future__ import annotations
@@ -366,20 +366,17 @@ def check_experiment(baud: int, dead: float, tolerance: float,
     assert r["estimate"] == pytest.approx(r["truth"], abs=tolerance)
 
 
-# make test: the estimator on the line as it behaves, one pair at the two ends of the baud
-# range, side by side; a bound on behaviour (a wrong sign, a missed batch, a lost read-back is
-# off by 10-40 ms), not on the figure. With the timing-bound tests (marker alone): beside a
-# launch on emulated hardware, the pair's two real-time processes starved the kernel's
-# pseudo-terminal workers, and that launch's motion controller seemed not to answer.
-CI_PAIR = {(9600, 0.019): (115200, 0.019)}
-
-
+# make test: the estimator on the line as it behaves, at the rate the hardware deployments run
+# (motor_run_baudrate), with the backend's own read-backs between the targets; a bound on
+# behaviour (a wrong sign, a missed batch, a lost read-back is off by 10-40 ms), not on the
+# figure. With the timing-bound tests (marker alone), by itself: beside a launch on emulated
+# hardware, real-time experiments starved the kernel's pseudo-terminal workers and that
+# launch's motion controller seemed not to answer; beside the 9600-baud experiment, a late
+# answer once made the driver refuse its configuration ('OK' to POS).
 @pytest.mark.zenoh
 @pytest.mark.alone
-@pytest.mark.parametrize(("baud", "dead"), [(9600, 0.019), (115200, 0.019)])
-def test_on_the_emulated_hardware_the_estimate_follows_the_truth(baud: int,
-                                                                 dead: float) -> None:
-    check_experiment(baud, dead, 0.005, CI_PAIR, _DONE["test"])
+def test_on_the_emulated_hardware_the_estimate_follows_the_truth() -> None:
+    check_experiment(115200, 0.019, 0.005, {}, _DONE["test"])
 
 
 # make bench: the figure and its target, every setting, at most two at a time and the

@@ -32,7 +32,7 @@ RTHM = [sys.executable, "-m", "rthm.cli"]
 # the services: a timeout named another cause than the fault. Two launches side by side name
 # every fault and agree with MIL as one does. The actuator-delay estimates against the
 # emulator's truth (tests/test_actuator_delay.py) moved by 2-4 ms beside launches: their 2 ms
-# target is a benchmark (make bench); make test runs one pair with a 5 ms bound, alone.
+# target is a benchmark (make bench); make test runs one with a 5 ms bound, alone.
 pytestmark = [pytest.mark.zenoh, pytest.mark.pty]
 # the tests that share the module's one Case I run: one worker, one run
 CASE_ONE = pytest.mark.xdist_group("hil-case-one")
