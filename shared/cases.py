@@ -165,7 +165,8 @@ def initial_tension(config: Config) -> float:
     if mode == "hybrid":
         s = config.substructure
         scale = FroudeScale(s.scale)
-        # at rest with F_ext = offset: F_N = m_N g + F_ext (full scale) holds the physical mass
+        # at rest with F_ext = offset: F_N = (hanging mass)·g + F_ext (full scale) holds the
+        # physical mass
         return float(scale.force_to_model(s.hanging_mass * s.g + scale.force(config.load.offset)))
     if mode in ("force_tracking", "decay"):
         return float(load_signal(config, np.zeros(1))[0])

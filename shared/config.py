@@ -227,14 +227,14 @@ class SubstructureConfig:
     g: float = _p(9.81, "m/s^2", "gravity on the numerical mass (5.1)", lo=0.0)
     scale: float = _p(1.0, "-", "Froude ratio: the numerical model runs in full scale with "
                       "m_N, f0_N given in full scale when > 1 (4.1.5.1)", lo=0.0, lo_open=True)
-    kind: str = _p("msd", "-", "numerical model (rthm.blocks.models): msd, the thesis' "
+    kind: str = _p("msd", "-", "numerical model (rthm.runtime.models): msd, the thesis' "
                    "mass-spring-damper (5.1); two_body, a second body (m_2) hung from m_N on a "
                    "spring of its own", choices=("msd", "two_body"))
     m_2: float = _p(0.25, "kg", "two_body: the second body's mass", lo=0.0, lo_open=True)
     f0_2: float = _p(0.3, "Hz", "two_body: natural frequency of the second body on its spring "
                      "to the first, sqrt(k_2/m_2)/2pi", lo=0.0, lo_open=True)
-    zeta_2: float = _p(0.002, "-", "two_body: damping ratio of the second body", lo=0.0,
-                       hi=10.0)
+    zeta_2: float = _p(0.002, "-", "two_body: damping ratio of the second body on its spring "
+                       "(the damper across it)", lo=0.0, hi=10.0)
 
     @property
     def hanging_mass(self) -> float:
@@ -313,6 +313,7 @@ _BOUNDS: dict[str, tuple[float | None, float]] = {
     "controller.force_min": (None, 1e3), "controller.force_max": (None, 1e3),
     "controller.rate_max": (None, 1e3),
     "substructure.m_N": (None, 1e12), "substructure.f0_N": (None, 100.0),
+    "substructure.m_2": (None, 1e12), "substructure.f0_2": (None, 100.0),
     "substructure.g": (None, 100.0), "substructure.scale": (None, 1e3),
     "load.offset": (-1e12, 1e12), "load.amplitude": (-1e12, 1e12), "load.t0": (None, 1e6),
     "load.frequency": (None, 1e3), "load.f_start": (None, 1e3), "load.f_end": (None, 1e3),
@@ -671,7 +672,8 @@ def _check_reference(c: Config) -> None:
     elif mode == "hybrid":
         s = c.substructure
         scale = FroudeScale(s.scale)
-        # at rest F_N = m_N g + F_ext (full scale) holds the physical mass; in model scale:
+        # at rest F_N = (hanging mass)·g + F_ext (full scale) holds the physical mass; in model
+        # scale:
         tension = float(scale.force_to_model(s.hanging_mass * s.g + scale.force(c.load.offset)))
         ld = c.load
         swing = abs(ld.amplitude) if ld.kind in ("step", "sine", "chirp") else \
@@ -683,12 +685,12 @@ def _check_reference(c: Config) -> None:
             # it); one ten times beyond it is a typing error, not a test
             raise ConfigError(
                 f"the load holds the numerical mass at up to {peak:.4g} N (model scale: "
-                f"substructure.m_N·g + |load.offset| + its swing), more than {LOAD_SANITY:g} "
-                f"× controller.force_max = {ctl.force_max:g} N: lower the load"
+                f"the numerical bodies' weight + |load.offset| + its swing), more than "
+                f"{LOAD_SANITY:g} × controller.force_max = {ctl.force_max:g} N: lower the load"
             )
         if tension < ctl.force_min:
             raise ConfigError(
-                f"the initial wire tension substructure.m_N·substructure.g + load.offset = "
+                f"the initial wire tension (the numerical bodies' weight + load.offset) = "
                 f"{tension:g} N (model scale) is below controller.force_min = {ctl.force_min:g} N:"
                 f" the wire would start slack; raise substructure.m_N, substructure.g or "
                 f"load.offset"

@@ -1,7 +1,8 @@
 """Every logged signal at its own time: the numerical substructure's x_N and F_ext stand for
 the model's time (the sample time plus the horizon the model was driven by), and the logs put
-them there, in MIL and from a distributed run's log alike. Each check here fails on a shift
-of one sample."""
+them there, in MIL and from a distributed run's log alike. The substructure's own output, the
+sea state's F_ext and x_N at the default horizon each fail on a shift of one sample; the load
+step's check fails on a shift of the horizon."""
 
 from __future__ import annotations
 
@@ -103,6 +104,33 @@ def test_mil_logs_a_load_step_at_its_own_time() -> None:
     wrong = np.flatnonzero((err > 1e-9) & (t > 1.0))
     assert wrong.size <= 1, t[wrong]
     assert all(abs(t[i] - 2.01) < cfg.loop.period for i in wrong)
+
+
+def test_at_the_default_horizon_x_N_is_closest_to_the_baseline_unshifted() -> None:
+    """The sea state at h = 46 ms: the log's x_N against the baseline's is closer than the
+    same log one sample early or late."""
+    from rthm.blocks import kpis
+
+    _, cfg = resolve("hybrid_sea_state", ["run.duration=40"])
+    r = mil.run(cfg)
+    base, log = r.baseline["x_N"][1:-1], r.signals["x_N"]
+    aligned = kpis.nrmse(base, log[1:-1])
+    early, late = kpis.nrmse(base, log[2:]), kpis.nrmse(base, log[:-2])
+    assert aligned < 0.6 * min(early, late), (aligned, early, late)
+
+
+def test_outside_hybrid_mode_the_substructure_gives_a_valid_reference() -> None:
+    """The load case's reference, with the model's held state for x_N: a finite force_ref
+    message (x_N nan would stop the service)."""
+    from rthm.transport import messages
+
+    for case in ("fixed_chirp", "decay_following", "free_decay"):
+        _, cfg = resolve(case)
+        sub = NumericalSubstructure(cfg, x_P0=0.3)
+        out = sub.step(0.5, 0.3, 0.046)
+        assert math.isfinite(out.x_N) and math.isfinite(out.force)
+        messages.message("force_ref", seq=0, t=0.5, force_ref=out.force, x_N=out.x_N,
+                         F_ext=0.0)
 
 
 def test_with_an_ideal_rig_x_N_follows_the_baseline_closer_than_a_shifted_copy() -> None:

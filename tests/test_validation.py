@@ -54,7 +54,7 @@ from rthm.runtime import mil
         ("moving_sine", ["load.kind=step", "load.offset=0", "load.t0=1"], "load.offset = 0 N"),
         ("moving_sine", ["load.kind=step", "load.amplitude=-3", "load.t0=0"],
          "load.offset + load.amplitude = 0 N"),
-        ("hybrid_case1", ["substructure.g=0"], "initial wire tension substructure.m_N"),
+        ("hybrid_case1", ["substructure.g=0"], "initial wire tension (the numerical bodies"),
         ("hybrid_case1", ["load.offset=-4.6"], "= 0.305 N (model scale) is below"),
         # force tracking on the moving mass with a load that does not vary
         ("moving_sine", ["load.kind=constant"], "needs a load that varies (got a constant 3 N)"),

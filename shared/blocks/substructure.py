@@ -2,7 +2,7 @@
 
 The thesis substructure is the lower mass-spring-damper of Fig. 5.1a, eq. (5.1)-(5.2) [5.2];
 :func:`mass_spring_damper` builds it, :func:`two_body` a second body hung from it, and
-:class:`LinearSubstructure` is the plug-in point for others (by name: :mod:`rthm.blocks.models`).
+:class:`LinearSubstructure` is the plug-in point for others (by name: :mod:`rthm.runtime.models`).
 """
 
 from __future__ import annotations
@@ -208,16 +208,19 @@ def two_body(*, m_N: float, k_N: float, b_N: float, m_2: float, k_2: float, b_2:
     State ``[x_N, v_N, x_2, v_2]`` [m, m/s, m, m/s], inputs ``[F_ext, x_P, g]`` [N, m, m/s²],
     output ``F_N`` [N]; F_ext acts on the first body::
 
-        m_N ẍ_N = F_ext + m_N g − b_N ẋ_N − k_N (x_N − x_P) + k_2 (x_2 − x_N)
-        m_2 ẍ_2 =        m_2 g − b_2 ẋ_2 − k_2 (x_2 − x_N)
+        m_N ẍ_N = F_ext + m_N g − b_N ẋ_N − k_N (x_N − x_P) + k_2 (x_2 − x_N) + b_2 (ẋ_2 − ẋ_N)
+        m_2 ẍ_2 =        m_2 g − k_2 (x_2 − x_N) − b_2 (ẋ_2 − ẋ_N)
         F_N     = k_N (x_N − x_P)   (force on the physical mass, 5.2)
+
+    The second body's damper is across its spring (a stiff link moves the two bodies as one,
+    and damps nothing of their common motion); the first body's is absolute, as in (5.1).
 
     Parameters
     ----------
     m_N, k_N, b_N : first body's mass [kg], its spring to the physical mass [N/m] and its
         absolute damping [N s/m].
-    m_2, k_2, b_2 : second body's mass [kg], its spring to the first [N/m] and its absolute
-        damping [N s/m].
+    m_2, k_2, b_2 : second body's mass [kg], its spring to the first [N/m] and the damping
+        across that spring [N s/m].
     dt : sample period [s], > 0.
     """
     _check_msd(m_N, k_N, b_N)
@@ -228,9 +231,9 @@ def two_body(*, m_N: float, k_N: float, b_N: float, m_2: float, k_2: float, b_2:
         raise ValueError(f"substructure.b_2 must be >= 0 and finite (got {b_2})")
     A = np.array([
         [0.0, 1.0, 0.0, 0.0],
-        [-(k_N + k_2) / m_N, -b_N / m_N, k_2 / m_N, 0.0],
+        [-(k_N + k_2) / m_N, -(b_N + b_2) / m_N, k_2 / m_N, b_2 / m_N],
         [0.0, 0.0, 0.0, 1.0],
-        [k_2 / m_2, 0.0, -k_2 / m_2, -b_2 / m_2],
+        [k_2 / m_2, b_2 / m_2, -k_2 / m_2, -b_2 / m_2],
     ])
     B = np.array([[0.0, 0.0, 0.0], [1.0 / m_N, k_N / m_N, 1.0], [0.0, 0.0, 0.0],
                   [0.0, 0.0, 1.0]])

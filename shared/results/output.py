@@ -40,6 +40,7 @@ MEANING = {
     "x_P_hat": "physical mass position estimate",
     "x_us": "ultrasound position",
     "x_N": "numerical mass position (the model's output for this time)",
+    "x_N2": "second numerical body's position (two_body)",
     "F_ext": "external force on the numerical mass (the model's input for this time)",
     "horizon": "predictor horizon in use",
     "latency": "round trip of the force reference: its arrival minus the sample time it echoes",

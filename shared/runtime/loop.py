@@ -218,7 +218,8 @@ class SubstructureOutput:
     force: float  # F_N (5.2), the force reference [N]
     F_ext: float  # external force on the numerical mass at t_model (model scale) [N]; nan
     # outside hybrid mode
-    x_N: float  # numerical mass position at t_model (model scale) [m]
+    x_N: float  # numerical mass position at t_model (model scale) [m]; outside hybrid mode
+    # the state held
     t_model: float  # [s]
 
 
@@ -274,8 +275,8 @@ class NumericalSubstructure:
         gives F_N = k_N(x_N − x_P) (5.2) in model scale. Other modes: the load case at
         ``t_sample``.
         """
-        if self.mode != "hybrid":
-            return SubstructureOutput(self.load(t_sample), math.nan, math.nan, t_sample)
+        if self.mode != "hybrid":  # the model does not move: its state held
+            return SubstructureOutput(self.load(t_sample), math.nan, self.position(), t_sample)
         t_model = t_sample + horizon_sub
         F_ext = self.load(t_model)
         steps = 1 if self.last_t is None else max(1, round((t_sample - self.last_t) / self.period))

@@ -269,6 +269,8 @@ def run(
     if end < n:
         t = t[:end]
         sig = {name: v[:end] for name, v in sig.items()}
+        if progress is not None:
+            progress(1.0)
     if mode == "hybrid":  # at the model time each output stands for
         model = np.array(outputs).reshape(-1, 3)
         if model.size:
@@ -276,8 +278,6 @@ def run(
             sig["F_ext"] = on_model_time(t, model[:, 0], model[:, 2])
         else:  # no reference came back: the model never moved
             sig["x_N"] = np.full(t.size, sub.position())
-        if progress is not None:
-            progress(1.0)
     wall = time.perf_counter() - wall0
     baseline = baseline_signals(c, t, load_signal(c, t), k_P, tension0)
     result = RunResult(
