@@ -48,7 +48,7 @@ test: $(BIN)/.installed
 
 # the wall-clock benchmarks: the MIL runner's speed, the injected-delay figures across
 # separate distributed runs and the actuator-delay estimate against the emulator's truth at
-# each baud rate and dead time, with their targets (about 9 minutes)
+# each baud rate and dead time, with their targets (about 7 minutes)
 bench: $(BIN)/.installed
 	$(BIN)/rthm bench mil
 	$(BIN)/python -m pytest -q -s -m bench tests/test_delay_injection.py \

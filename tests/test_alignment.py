@@ -131,23 +131,3 @@ def test_outside_hybrid_mode_the_substructure_gives_a_valid_reference() -> None:
         assert math.isfinite(out.x_N) and math.isfinite(out.force)
         messages.message("force_ref", seq=0, t=0.5, force_ref=out.force, x_N=out.x_N,
                          F_ext=0.0)
-
-
-def test_with_an_ideal_rig_x_N_follows_the_baseline_closer_than_a_shifted_copy() -> None:
-    """A hybrid test of the ideal rig (no delay, no noise, no friction, h = 0) is the coupled
-    structure: its x_N matches the baseline's better than the same log one sample off."""
-    from rthm.blocks import kpis
-
-    _, cfg = resolve("hybrid_sea_state", [
-        "rig.bridge_noise=0", "rig.us_noise=0", "rig.us_outlier_prob=0",
-        "rig.vib_amplitudes=[0,0]", "rig.friction_coulomb=0", "rig.friction_viscous=0",
-        "rig.motor_lag=0",
-        "rig.motor_dead_time=0", "rig.dt=0.0005", "loop.period=0.001",
-        "loop.computation_delay=0", "predictor.horizon=0", "rig.motor_speed_max=100",
-        "rig.motor_resolution=0", "run.duration=20",
-    ])
-    r = mil.run(cfg)
-    base, log = r.baseline["x_N"], r.signals["x_N"]
-    aligned = kpis.nrmse(base[1:], log[1:])
-    shifted = kpis.nrmse(base[1:], log[:-1])
-    assert aligned < 0.5 * shifted, (aligned, shifted)

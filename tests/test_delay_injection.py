@@ -12,7 +12,7 @@ only, or not at all, is off by 10-25 ms), and the substructure's horizon follows
 age. The same run's figure to 1 ms is a benchmark.
 
 The wall-clock figures across separate runs are a benchmark (marker ``bench``, ``make bench``:
-``pytest -m bench -s tests/test_delay_injection.py``; about 7 minutes): six runs of 34 s with
+``pytest -m bench -s tests/test_delay_injection.py``; about 5 minutes): six runs of 34 s with
 0, 10 and 25 ms each way (25 ms four times: adaptive and fixed horizon, twice), and the stepped
 run with nothing beside it; their targets are the asserts (the stepped run's extra round trip
 to 1 ms, round trip + 2 × delay to ``RUN_SCATTER`` across runs, the horizon at
