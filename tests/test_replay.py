@@ -177,7 +177,8 @@ def test_missing_source(tmp_path: Path) -> None:
 
 
 # -- MCAP logs ----------------------------------------------------------------------------------
-def _record(config: Config, stem: Path, *, streams: tuple[str, ...]) -> tuple[Path, dict]:
+def _record(config: Config, stem: Path, *, streams: tuple[str, ...],
+            lost: frozenset[int] = frozenset()) -> tuple[Path, dict]:
     """A hybrid loop on the virtual rig, published as the services would, into an MCAP log.
 
     Order per sample (as sensing, estimation, actuation, substructure): raw frame → ``sense``;
@@ -204,7 +205,7 @@ def _record(config: Config, stem: Path, *, streams: tuple[str, ...]) -> tuple[Pa
                        drain_interval=0.0)
 
     def publish(stream: str, t: float, **values: object) -> None:
-        if stream in streams:
+        if stream in streams and not (stream == "predicted" and round(t / T) in lost):
             payload = messages.encode(stream, seq=seq[stream], t=t, **values)
             writer.enqueue(f"rthm/lab/{stream}", payload, clock[0])
         seq[stream] += 1
@@ -285,3 +286,34 @@ def test_mcap_log_with_another_horizon(hybrid_config: Config, tmp_path: Path,
     cols = _columns(out / "replay.csv")
     assert {"recorded_theta_w_pred", "theta_w_pred", "x_pred"} <= set(cols)
     assert not math.isnan(cols["theta_M_cmd"][0])
+
+
+def test_a_sample_lost_on_the_way_to_the_log_keeps_the_grid(hybrid_config: Config,
+                                                           tmp_path: Path) -> None:
+    """Three predicted samples missing from the log (at 2, 4.5 and 7 s): the launcher's
+    collection still puts every row on the loop's grid, so the baseline and the per-mode
+    verdicts see uniform steps and the rows after a loss keep their times."""
+    from rthm.launcher.collect import collect
+
+    T = hybrid_config.loop.period
+    lost = frozenset({round(2.0 / T), round(4.5 / T), round(7.0 / T)})
+    _record(hybrid_config, tmp_path / "log" / "run", streams=ALL_STREAMS, lost=lost)
+    result = collect(tmp_path, hybrid_config, "hybrid_case1")
+    t = result.signals["t"]
+    assert t.size == round(hybrid_config.run.duration / T)
+    np.testing.assert_allclose(np.diff(t), T, rtol=0, atol=1e-9)
+    assert result.kpis["samples"]["logged"] == t.size - 3
+    assert all(m["reasons"] == [] or "uniform" not in " ".join(m["reasons"])
+               for m in result.kpis["validity"]["modes"])
+    # the baseline at the rows after the losses is the baseline of those times
+    grid = np.arange(round(hybrid_config.run.duration / T)) * T
+    np.testing.assert_allclose(result.baseline["x_P"], _baseline_x_P(hybrid_config, grid),
+                               rtol=0, atol=1e-12)
+
+
+def _baseline_x_P(config: Config, t: np.ndarray) -> np.ndarray:
+    from rthm.cases import load_signal
+    from rthm.runtime.evaluate import baseline_signals
+
+    return baseline_signals(config, t, load_signal(config, t), config.rig.k_P,
+                            initial_tension(config))["x_P"]

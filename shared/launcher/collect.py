@@ -46,8 +46,12 @@ def collect(out: Path, config: Config, case: str) -> Any:
     if "predicted" not in streams or "motor_cmd" not in streams:
         raise ConfigError("the log holds no loop data (predicted/motor_cmd missing)")
     tp = streams["predicted"]["t"]
-    keep = (tp >= -1e-9) & (tp < config.run.duration - 1e-9)
-    t = tp[keep]
+    logged = np.unique(tp[(tp >= -1e-9) & (tp < config.run.duration - 1e-9)])
+    # the loop's grid, whole: a sample lost on the way to the log (a dropped message, a
+    # stalled host) is a row held from the one before, not a gap that would shift the
+    # baseline (simulated a period a row) and every later row against it
+    t = logged[0] + T * np.arange(round((logged[-1] - logged[0]) / T) + 1) if logged.size \
+        else logged
 
     def on_grid(stream: str, name: str, *, interp: bool = False) -> np.ndarray:
         data = streams.get(stream)
@@ -111,7 +115,8 @@ def collect(out: Path, config: Config, case: str) -> Any:
                        units={k: UNITS[k] for k in (*sig, *baseline) if k in UNITS},
                        baseline=baseline)
     result.kpis = compute_kpis(result, k_P=config.rig.k_P)
-    result.kpis["samples"] = {"expected": round(config.run.duration / T), "logged": int(t.size)}
+    result.kpis["samples"] = {"expected": round(config.run.duration / T),
+                              "logged": int(logged.size)}
     result.kpis["log_bad_payloads"] = bad
     lat = sig.get("latency")
     if lat is not None and np.isfinite(lat).any():
