@@ -60,6 +60,24 @@ def _non_negative(name: str, value: float) -> None:
         raise ValueError(f"{name} must be >= 0 and finite (got {value})")
 
 
+def _check_physical(m_P: float, k_P: float, b_P: float, g: float, dt: float) -> None:
+    for name, value in (("m_P", m_P), ("k_P", k_P), ("dt", dt)):
+        _positive(f"baseline.{name}", value)
+    _non_negative("baseline.b_P", b_P)
+    if not math.isfinite(g):
+        raise ValueError(f"baseline.g must be finite (got {g})")
+
+
+def _states(A: np.ndarray, B: np.ndarray, F_ext: np.ndarray, g: float, x0: np.ndarray,
+            dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(F_ext, states)``: the coupled system's response to ``F_ext`` and gravity, held."""
+    F_ext = np.asarray(F_ext, dtype=float)
+    if F_ext.ndim != 1:
+        raise ValueError(f"F_ext must be 1-D (got shape {F_ext.shape})")
+    u = np.column_stack([F_ext, np.full_like(F_ext, g)])
+    return F_ext, simulate_lti(A, B, u, x0, dt)
+
+
 @dataclass(frozen=True, kw_only=True)
 class CoupledBaseline:
     """Two mass-spring-dampers in series, all numerical (Fig. 5.1a / 13.1a).
@@ -92,12 +110,10 @@ class CoupledBaseline:
     dt: float
 
     def __post_init__(self) -> None:
-        for name in ("m_P", "k_P", "m_N", "k_N", "dt"):
+        _check_physical(self.m_P, self.k_P, self.b_P, self.g, self.dt)
+        for name in ("m_N", "k_N"):
             _positive(f"baseline.{name}", getattr(self, name))
-        for name in ("b_P", "b_N"):
-            _non_negative(f"baseline.{name}", getattr(self, name))
-        if not math.isfinite(self.g):
-            raise ValueError(f"baseline.g must be finite (got {self.g})")
+        _non_negative("baseline.b_N", self.b_N)
 
     def mass_matrix(self) -> np.ndarray:
         """``M = diag(m_P, m_N)`` [kg]."""
@@ -140,12 +156,7 @@ class CoupledBaseline:
         ``"x_P"``, ``"v_P"``, ``"x_N"``, ``"v_N"`` [m, m/s] and ``"F_N"`` [N] (5.2), each the
         length of ``F_ext``, value at each sample before that sample's update.
         """
-        F_ext = np.asarray(F_ext, dtype=float)
-        if F_ext.ndim != 1:
-            raise ValueError(f"F_ext must be 1-D (got shape {F_ext.shape})")
-        A, B = self.state_space()
-        u = np.column_stack([F_ext, np.full_like(F_ext, self.g)])
-        states = simulate_lti(A, B, u, x0, self.dt)
+        _, states = _states(*self.state_space(), F_ext, self.g, x0, self.dt)
         x_P, v_P, x_N, v_N = states.T
         return {
             "x_P": x_P,
@@ -186,11 +197,7 @@ class LinearCoupledBaseline:
     dt: float
 
     def __post_init__(self) -> None:
-        for name in ("m_P", "k_P", "dt"):
-            _positive(f"baseline.{name}", getattr(self, name))
-        _non_negative("baseline.b_P", self.b_P)
-        if not math.isfinite(self.g):
-            raise ValueError(f"baseline.g must be finite (got {self.g})")
+        _check_physical(self.m_P, self.k_P, self.b_P, self.g, self.dt)
         sub = self.substructure
         if sub.n_inputs != 3 or sub.n_outputs != 1:
             raise ValueError("the substructure must take [F_ext, x_P, g] and give F_N "
@@ -229,12 +236,7 @@ class LinearCoupledBaseline:
         """Response to ``F_ext`` [N] sampled at ``dt`` and held, from state ``x0``: ``"x_P"``,
         ``"v_P"``, each body's position ``"x_N"``, ``"x_N2"``, … (every second state of the
         substructure) and ``"F_N"`` [N], value at each sample before that sample's update."""
-        F_ext = np.asarray(F_ext, dtype=float)
-        if F_ext.ndim != 1:
-            raise ValueError(f"F_ext must be 1-D (got shape {F_ext.shape})")
-        A, B = self.state_space()
-        u = np.column_stack([F_ext, np.full_like(F_ext, self.g)])
-        states = simulate_lti(A, B, u, x0, self.dt)
+        F_ext, states = _states(*self.state_space(), F_ext, self.g, x0, self.dt)
         sub = self.substructure
         z = states[:, 2:]
         inputs = np.column_stack([F_ext, states[:, 0], np.full_like(F_ext, self.g)])

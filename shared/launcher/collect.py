@@ -95,9 +95,9 @@ def collect(out: Path, config: Config, case: str) -> Any:
         sig["age"] = on_grid("latency", "age")
         # the numerical mass at the model's time each output stands for: the echoed sample
         # time plus the horizon_sub that sample was predicted by (SubstructureOutput)
-        t_model = model_times(streams.get("force_ref"), streams.get("predicted"))
+        ref = streams.get("force_ref")
+        t_model = model_times(ref, streams.get("predicted"))
         for name in ("x_N", "F_ext"):
-            ref = streams.get("force_ref")
             sig[name] = np.full(t.size, np.nan) if ref is None or name not in ref else \
                 on_model_time(t, t_model, ref[name])
     for name, values in sig.items():  # hold the last value over lost samples

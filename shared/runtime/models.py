@@ -100,14 +100,7 @@ def coupled_baseline(s: SubstructureConfig, *, m_P: float, k_P: float, b_P: floa
 def coupled_frequencies(s: SubstructureConfig, *, m_P: float, k_P: float) -> list[float]:
     """The coupled structure's undamped modes [Hz], ascending (Fig. 5.1a): every damping
     ratio of the table (``zeta_*``) and the physical one left out."""
-    if s.kind == "msd":
-        lam = s.scale
-        m_N = s.m_N / lam**3
-        k_N = m_N * (2 * math.pi * s.f0_N * math.sqrt(lam)) ** 2
-        base = CoupledBaseline(m_P=m_P, k_P=k_P, b_P=0.0, m_N=m_N, k_N=k_N, b_N=0.0, g=0.0,
-                               dt=1.0)
-        return [float(v) for v in base.natural_frequencies()]
     undamped = dataclasses.replace(s, **{f.name: 0.0 for f in dataclasses.fields(s)
                                          if f.name.startswith("zeta")})
-    base2 = coupled_baseline(undamped, m_P=m_P, k_P=k_P, b_P=0.0, g=0.0, dt=1.0)
-    return [float(v) for v in base2.natural_frequencies()]
+    base = coupled_baseline(undamped, m_P=m_P, k_P=k_P, b_P=0.0, g=0.0, dt=1.0)
+    return [float(v) for v in base.natural_frequencies()]
