@@ -452,9 +452,14 @@ def test_the_safe_sequence_ramps_at_the_rate_limit_however_often_the_loop_wakes(
             if key.endswith("/motor_cmd") and m["state"] == "safe" and m["enabled"]]
     moving = [(at, a) for (at, a), (_, b) in itertools.pairwise(ramp) if b != a]
     assert len(moving) >= 10
+    # each step at most the rate limit's worth of a period, whatever woke the loop
+    steps = np.abs(np.diff([a for _, a in moving]))
+    assert steps.max() <= rate * T * (1 + 1e-9), (steps.max(), rate * T)
+    # and about one step a period on the wall clock: a step at each wake-up would be several
+    # times the rate (the bound is loose: on a loaded machine two estimates can come together)
     (t0, a0), (t1, a1) = moving[0], moving[-1]
     speed = (a1 - a0) / (t1 - t0)
-    assert 0.7 * rate <= speed <= 1.15 * rate, (speed, rate)
+    assert 0.7 * rate <= speed <= 1.5 * rate, (speed, rate)
 
 
 class Producer(Service):

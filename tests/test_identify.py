@@ -248,6 +248,10 @@ def _loop_delay(horizon: float, extra: tuple[str, ...] = ()) -> tuple[identify.D
     return fit, float(analysis_summary(cfg.to_dict())["net_delay"])
 
 
+# the tests of the module's one set of fits: one worker computes it
+SHARED_RUNS = pytest.mark.xdist_group("identify-delay-fits")
+
+
 @pytest.fixture(scope="module")
 def delay_fits() -> dict[str, tuple[identify.DelayFit, float]]:
     return {
@@ -257,6 +261,7 @@ def delay_fits() -> dict[str, tuple[identify.DelayFit, float]]:
     }
 
 
+@SHARED_RUNS
 @pytest.mark.parametrize("case", ["predicted", "unpredicted"])
 def test_loop_delay_is_the_net_delay_after_prediction(
     delay_fits: dict[str, tuple[identify.DelayFit, float]], case: str
@@ -268,6 +273,7 @@ def test_loop_delay_is_the_net_delay_after_prediction(
     assert fit.equilibrium == pytest.approx(2.0 / RigConfig().k_P, abs=0.002)
 
 
+@SHARED_RUNS
 def test_loop_delay_difference_is_the_prediction_horizon(
     delay_fits: dict[str, tuple[identify.DelayFit, float]],
 ) -> None:
@@ -277,6 +283,7 @@ def test_loop_delay_difference_is_the_prediction_horizon(
     assert without.h - with_prediction.h == pytest.approx(0.04, abs=0.002)
 
 
+@SHARED_RUNS
 def test_loop_delay_without_friction_is_the_closed_form(
     delay_fits: dict[str, tuple[identify.DelayFit, float]],
 ) -> None:

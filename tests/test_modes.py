@@ -194,6 +194,10 @@ def test_saturation_is_the_fraction_of_steps_at_the_speed_limit() -> None:
 
 
 # -- MIL on the virtual rig: the thesis' Case I and II ------------------------------------------
+# the tests of the module's one set of runs: one worker computes it
+SHARED_RUNS = pytest.mark.xdist_group("modes-default-runs")
+
+
 @pytest.fixture(scope="module")
 def runs() -> dict[str, RunResult]:
     return {case: mil.run(resolve(case)[1]) for case in ("hybrid_case1", "hybrid_case2")}
@@ -204,6 +208,7 @@ def defaults(runs: dict[str, RunResult]) -> dict[str, dict[str, object]]:
     return {case: r.kpis for case, r in runs.items()}
 
 
+@SHARED_RUNS
 @pytest.mark.parametrize(("case", "shift"), [("hybrid_case1", -1), ("hybrid_case2", 1)])
 def test_at_the_defaults_the_physical_mode_is_a_limit_cycle_at_a_shifted_frequency(
         defaults: dict[str, dict[str, object]], case: str, shift: int) -> None:
@@ -233,6 +238,7 @@ def test_a_forced_response_is_judged_on_its_spectrum() -> None:
     assert v["modes"][0]["freq_error"] == pytest.approx(0.0, abs=0.02)
 
 
+@SHARED_RUNS
 def test_the_baseline_through_the_same_judge_is_valid(runs: dict[str, RunResult]) -> None:
     """The run's x_P replaced by its baseline's (the ideal hybrid test), everything else as
     the run: valid, with no reason given."""
@@ -243,6 +249,7 @@ def test_the_baseline_through_the_same_judge_is_valid(runs: dict[str, RunResult]
     assert all(m["freq_error"] == 0.0 and not m["limit_cycle"] for m in v["modes"])
 
 
+@SHARED_RUNS
 def test_the_report_opens_with_the_verdict(runs: dict[str, RunResult], tmp_path: Path) -> None:
     page = write_report(runs["hybrid_case1"], tmp_path).read_text()
     verdict = page.index('<div class="verdict invalid"><strong>Not valid</strong>')

@@ -21,6 +21,7 @@ from numpy.typing import ArrayLike
 
 from rthm.blocks.predictor import polynomial_weights
 from rthm.blocks.scaling import FroudeScale
+from rthm.results.figures import layout
 from rthm.runtime import models
 
 matplotlib.use("Agg")  # files only, no display
@@ -504,7 +505,7 @@ def _bode_figure(p: _Params, path: Path) -> None:
             f"Force actuation model (Fig. 8.3): delay {delay * 1e3:.1f} ms "
             f"(dead time + computation + T/2), lag {p.lag * 1e3:.1f} ms"
         )
-        fig.tight_layout()
+        layout(fig, rows=2, cols=2, suptitle=True)
         fig.savefig(path, dpi=110)
     finally:
         plt.close(fig)
@@ -535,7 +536,7 @@ def _predictor_figure(p: _Params, path: Path, measured: float | None = None) -> 
         for ax in (ax_gain, ax_phase):
             ax.grid(True, which="both", alpha=0.3)
             ax.legend(fontsize=8)
-        fig.tight_layout()
+        layout(fig, rows=2)
         fig.savefig(path, dpi=110)
     finally:
         plt.close(fig)
@@ -574,7 +575,7 @@ def _damping_figure(p: _Params, path: Path, measured: float | None = None) -> No
         )
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=8)
-        fig.tight_layout()
+        layout(fig, rows=1)
         fig.savefig(path, dpi=110)
     finally:
         plt.close(fig)

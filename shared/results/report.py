@@ -20,6 +20,7 @@ import numpy as np
 from rthm import __version__
 from rthm.blocks.kpis import lowpass, psd_peaks, welch_psd
 from rthm.results.analysis import SUMMARY_FIELDS, analysis_figures, analysis_summary
+from rthm.results.figures import layout
 from rthm.runtime.result import RunResult
 
 matplotlib.use("Agg")  # files only, no display
@@ -207,8 +208,8 @@ def _figure(rows: int, *, height: float) -> Iterator[tuple[Figure, list[Axes]]]:
         plt.close(fig)
 
 
-def _save(fig: Figure, path: Path) -> Path:
-    fig.tight_layout()
+def _save(fig: Figure, path: Path, *, suptitle: bool = False) -> Path:
+    layout(fig, rows=len(fig.axes), suptitle=suptitle)  # one column of panels sharing x
     fig.savefig(path, dpi=110)
     return path
 
@@ -271,7 +272,7 @@ def _timeseries_figure(result: RunResult, force_lp: np.ndarray | None, path: Pat
             )
         axes[-1].set_xlabel("time [s]")
         fig.suptitle(f"{result.case} ({result.mode}): time series; dashed: numerical baseline")
-        return _save(fig, path)
+        return _save(fig, path, suptitle=True)
 
 
 def _force_error_figure(result: RunResult, force_lp: np.ndarray, path: Path) -> Path:
