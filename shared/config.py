@@ -163,6 +163,16 @@ class NetworkConfig:
 
 @dataclass(frozen=True)
 class PredictorConfig:
+    kind: str = _p("polynomial", "-", "the predictor (rthm.runtime.predictors): polynomial, the "
+                   "thesis' least-squares extrapolation of the wheel angle (9.6); kalman, a Kalman "
+                   "filter on the physical mass's model (rig.m_P, rig.k_P, rig.zeta_P) driven by "
+                   "the observed tension, propagated over the horizon", choices=("polynomial",
+                                                                                "kalman"))
+    force_noise: float = _p(0.5, "N", "kalman: standard deviation of the force the mass's "
+                            "model leaves out (friction, a model a little off); larger trusts "
+                            "the samples more", lo=0.0, lo_open=True, hi=100.0)
+    position_noise: float = _p(0.00005, "m", "kalman: standard deviation of the measured "
+                               "position (encoder and observers)", lo=0.0, lo_open=True, hi=1.0)
     degree: int = _p(3, "-", "polynomial degree n (odd; 3 in the thesis, 9.3.1)", lo=0, hi=10)
     samples: int = _p(6, "-", "number of samples m in the least-squares fit (> degree)", lo=1,
                       hi=1000)
@@ -560,6 +570,12 @@ def _check_mode(c: Config) -> None:
         raise ConfigError(
             f"rig.mass_fixed = true needs run.mode = force_tracking (12.1.1): run.mode = {mode} "
             f"needs the physical mass to move"
+        )
+    if c.predictor.kind == "kalman" and (c.rig.mass_fixed or mode == "free_decay"):
+        why = "rig.mass_fixed = true" if c.rig.mass_fixed else "run.mode = free_decay"
+        raise ConfigError(
+            f"predictor.kind = kalman models the physical mass moving on the wire; with {why} "
+            "the wheel does not follow that model: use predictor.kind = polynomial"
         )
     if mode in ("decay", "free_decay") and c.rig.x0 == 0.0:
         raise ConfigError(

@@ -190,6 +190,25 @@ def test_an_unknown_sweep_metric_fails_before_the_grid_runs(
     assert len(runs) == 1  # the first point names the KPIs; the rest of the grid never ran
 
 
+def test_a_sweep_kpi_names_a_list_element_by_its_index() -> None:
+    """validity.modes.1.freq: the second mode's frequency; a list itself, or past its end,
+    is refused with a hint."""
+    from rthm.config import ConfigError
+    from rthm.tools.sweep import check_metrics, lookup
+
+    kpis = {"validity": {"modes": [{"freq": 0.1, "amplitude_ratio": [1.0, 0.9]},
+                                   {"freq": 0.53, "amplitude_ratio": [0.6, 0.7]}]}}
+    assert lookup(kpis, "validity.modes.1.freq") == 0.53
+    assert lookup(kpis, "validity.modes.1.amplitude_ratio.0") == 0.6
+    assert lookup(kpis, "validity.modes.2.freq") is None
+    check_metrics(kpis, ["validity.modes.1.freq", "validity.modes.0.amplitude_ratio.1"],
+                  mode="hybrid")
+    for bad in ("validity.modes.1.amplitude_ratio", "validity.modes.3.freq",
+                "validity.modes.x.freq"):
+        with pytest.raises(ConfigError, match="by its index"):
+            check_metrics(kpis, [bad], mode="hybrid")
+
+
 def test_config_show_is_the_resolved_configuration(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["config", "show", "hybrid_case2", "--set", "predictor.horizon=0.04"]) == 0
     shown = tomllib.loads(capsys.readouterr().out)

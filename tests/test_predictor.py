@@ -219,11 +219,11 @@ def test_estimation_predicts_on_the_actual_times_when_a_sample_is_late_or_missin
     assert e.theta_w_pred == pytest.approx(theta(last + h), abs=1e-12)
     assert e.x_pred == pytest.approx(0.24 + cfg.rig.r * theta(last + e.horizon_sub), abs=1e-12)
     uniform = float(polynomial_weights(cfg.predictor.degree, cfg.predictor.samples, h, T)
-                    @ est.history)
+                    @ est.predictor.history)
     assert abs(uniform - theta(last + h)) > 1e-4  # 1000× the fit's error and more
     regular = Estimation(cfg, x_ref=0.24)
     for k in range(30):  # on the grid: the fixed weights, bit for bit
         e = feed(regular, k * T)
     assert regular.irregular == 0
     assert e.theta_w_pred == float(polynomial_weights(
-        cfg.predictor.degree, cfg.predictor.samples, h, T) @ regular.history)
+        cfg.predictor.degree, cfg.predictor.samples, h, T) @ regular.predictor.history)

@@ -18,12 +18,12 @@ from rthm.blocks.calibration import SensorCalibration
 from rthm.blocks.controller import ForceController, ForceControllerParams
 from rthm.blocks.horizon import HorizonEstimator
 from rthm.blocks.observers import BiasObserver, ForceObserver
-from rthm.blocks.predictor import polynomial_weights, predict_general
+from rthm.blocks.predictor import polynomial_weights
 from rthm.blocks.scaling import FroudeScale
 from rthm.cases import load_signal
 from rthm.config import Config
 from rthm.rig.interface import SensorFrame
-from rthm.runtime import models
+from rthm.runtime import models, predictors
 
 
 @dataclass(frozen=True)
@@ -68,26 +68,10 @@ class Estimate:
     horizon_sub: float  # [s]
 
 
-class _Weights:
-    """Predictor weights per horizon, cached (the horizon changes seldom and slowly)."""
-
-    def __init__(self, degree: int, samples: int, dt: float) -> None:
-        self.degree, self.samples, self.dt = degree, samples, dt
-        self._cache: dict[float, np.ndarray] = {}
-
-    def __call__(self, horizon: float) -> np.ndarray:
-        w = self._cache.get(horizon)
-        if w is None:
-            if len(self._cache) >= 4096:
-                self._cache.clear()
-            w = self._cache[horizon] = polynomial_weights(
-                self.degree, self.samples, horizon, self.dt
-            )
-        return w
-
-
 class Estimation:
-    """Observers (11.3, 10.3) and the predictor (9.6) on the loop's samples.
+    """Observers (11.3, 10.3) and the predictor ``predictor.kind`` names
+    (:mod:`rthm.runtime.predictors`; the thesis' polynomial, 9.6, by default) on the loop's
+    samples.
 
     The local path (the feedforward's wheel angle) is predicted by the actuator delay
     ``horizon``; the substructure's input by ``horizon + L̂`` where L̂ is the measured loop
@@ -112,35 +96,21 @@ class Estimation:
         self._horizon_exact = self.horizon
         self.horizon_band = c.predictor.horizon_band
         self.horizon_rate = c.predictor.horizon_rate
-        self.samples = c.predictor.samples
-        self.weights = _Weights(c.predictor.degree, c.predictor.samples, T)
+        self.predictor = predictors.build(c, x_ref)  # predictor.kind
         self.adaptive = adaptive
         self.fixed_latency = c.predictor.fixed_latency
         self.latency_filter = HorizonEstimator(
             dt=T, window=c.predictor.latency_window, max_rate=c.predictor.latency_rate
         )
         self.latency_state = self.latency_filter.initial_state()
-        self.history = np.zeros(self.samples)
-        self.times = np.zeros(self.samples)
         self.period = T
-        self.degree = c.predictor.degree
-        self.irregular = 0  # predictions made on the actual, uneven sample times
-        self.count = 0
-        self._uneven_until = 0  # the window holds a step off the period grid up to this count
         self.f_state: float | None = None
         self.b_state: float | None = None
 
-    def _predict(self, horizon: float) -> float:
-        """The wheel angle ``horizon`` after the newest sample (9.6): the fixed weights when
-        the window is on the period grid; a fit on the actual sample times when it is not (a
-        sample taken late or skipped by a stalled host), which the fixed weights would read
-        as evenly spaced and extrapolate wildly."""
-        if self.samples < 2 or self.count > self._uneven_until:
-            return float(self.weights(horizon) @ self.history)
-        if not np.all(np.diff(self.times) > 0):
-            return float(self.history[-1])  # times out of order: no extrapolation at all
-        self.irregular += 1
-        return predict_general(self.times, self.history, self.times[-1] + horizon, self.degree)
+    @property
+    def irregular(self) -> int:
+        """Predictions made for samples off the period grid (a late or skipped one)."""
+        return self.predictor.irregular
 
     def set_actuator_delay(self, delay: float) -> None:
         """Move the local horizon towards the actuator's measured equivalent delay [s]: by at
@@ -182,20 +152,12 @@ class Estimation:
         self.f_state, force_hat = self.force_obs.step(
             self.f_state, theta_M=m.theta_M, theta_w=theta_w, force_meas=m.force_meas
         )
-        self.history[:-1] = self.history[1:]
-        self.history[-1] = theta_w
-        self.times[:-1] = self.times[1:]
-        self.times[-1] = m.t
-        self.count += 1
-        if self.count > 1 and not abs(m.t - float(self.times[-2]) - self.period) \
-                <= 1e-4 * self.period:
-            # this step is off the grid until it leaves the window, samples - 1 steps later
-            self._uneven_until = self.count + self.samples - 2
+        self.predictor.push(m.t, theta_w, force_hat)
         h = self.horizon
         h_sub = h + (self.latency_state.latency if self.adaptive else self.fixed_latency)
-        warm = self.count >= self.samples
-        theta_pred = self._predict(h) if warm and h > 0 else theta_w
-        theta_sub = self._predict(h_sub) if warm and h_sub > 0 else theta_w
+        warm = self.predictor.warm
+        theta_pred = self.predictor.predict(h) if warm and h > 0 else theta_w
+        theta_sub = self.predictor.predict(h_sub) if warm and h_sub > 0 else theta_w
         return Estimate(
             t=m.t, theta_w=theta_w, theta_w_pred=theta_pred, x_P_hat=self.x_ref + self.r * theta_w,
             x_pred=self.x_ref + self.r * theta_sub, force_hat=force_hat,

@@ -45,11 +45,16 @@ def parse_grids(texts: Sequence[str]) -> list[tuple[str, list[Any]]]:
 
 
 def lookup(kpis: dict[str, Any], dotted: str) -> Any:
+    """The KPI value ``dotted`` names: tables by key, lists by index (``validity.modes.1.freq``
+    is the second mode's frequency); None where there is none."""
     value: Any = kpis
     for part in dotted.split("."):
-        if not isinstance(value, dict) or part not in value:
+        if isinstance(value, dict) and part in value:
+            value = value[part]
+        elif isinstance(value, list) and part.isdigit() and int(part) < len(value):
+            value = value[int(part)]
+        else:
             return None
-        value = value[part]
     return value
 
 
@@ -69,9 +74,9 @@ def check_metrics(kpis: dict[str, Any], metrics: Sequence[str], *, mode: str) ->
     """Every metric must name a KPI value (not a table) that a run of this case produces."""
     known = kpi_names(kpis)
     for metric in metrics:
-        if metric in known:
-            continue
         table = lookup(kpis, metric)
+        if metric in known or (table is not None and not isinstance(table, dict | list)):
+            continue
         if isinstance(table, dict):
             raise ConfigError(
                 f"--metric/--also: {metric!r} is a table of KPIs; name one of "
@@ -81,7 +86,8 @@ def check_metrics(kpis: dict[str, Any], metrics: Sequence[str], *, mode: str) ->
         hint = f" (did you mean {close[0]!r}?)" if close else ""
         raise ConfigError(
             f"--metric/--also: no KPI {metric!r} in run.mode = {mode}{hint}; "
-            f"known: {', '.join(known)}"
+            f"known: {', '.join(known)} (an element of a list by its index, e.g. "
+            "validity.modes.1.freq)"
         )
 
 

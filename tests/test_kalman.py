@@ -1,0 +1,178 @@
+"""The model-based predictor (predictor.kind = kalman): the filter and its prediction against
+closed forms, against the polynomial on noisy samples, and the predictors' registry."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+from rthm.blocks.kalman import KalmanPredictor, MassModel
+from rthm.blocks.predictor import polynomial_weights
+from rthm.cases import resolve
+from rthm.config import ConfigError
+from rthm.runtime import mil, predictors
+
+M, K, R, KW, XREF, T0 = 1.84, 20.098, 0.05, 5000.0, 0.1, 2.0
+B = 2 * 0.0003 * math.sqrt(K * M)
+DT, H = 0.02, 0.046
+
+
+def model(**over: float) -> MassModel:
+    args = {"m_P": M, "k_P": K, "b_P": B, "r": R, "k_wire": KW, "x_ref": XREF, "T0": T0}
+    args.update(over)
+    return MassModel(**args)
+
+
+def free_motion(t: np.ndarray, tension: float, x0: float, v0: float) -> np.ndarray:
+    """x(t) of m ẍ = −k x − b ẋ + T for a constant T: the damped oscillator's closed form
+    about T/k."""
+    wn = math.sqrt(K / M)
+    zeta = B / (2 * math.sqrt(K * M))
+    wd = wn * math.sqrt(1 - zeta**2)
+    xs = tension / K
+    a = x0 - xs
+    c = (v0 + zeta * wn * a) / wd
+    return xs + np.exp(-zeta * wn * t) * (a * np.cos(wd * t) + c * np.sin(wd * t))
+
+
+def test_the_discrete_model_is_the_exponential_of_the_augmented_matrix() -> None:
+    m = model()
+    phi, gamma = m.discrete(DT)
+    a = np.array([[0, 1], [-K / M, -B / M]])
+    np.testing.assert_allclose(phi, scipy.linalg.expm(a * DT), rtol=1e-12)
+    # Γ = ∫₀^T e^{Aτ} dτ · B, from A⁻¹(Φ − I)B
+    np.testing.assert_allclose(gamma, np.linalg.solve(a, phi - np.eye(2)) @ [0, 1 / M],
+                               rtol=1e-9)
+    assert m.discrete(DT) is m.discrete(DT)  # cached
+
+
+def test_the_wire_stretch_is_undone_both_ways() -> None:
+    m = model()
+    x = m.position(0.3, 5.0)
+    assert x == pytest.approx(XREF + R * 0.3 - 3.0 / KW, abs=1e-15)
+    assert m.wheel_angle(x, 5.0) == pytest.approx(0.3, abs=1e-13)
+
+
+def test_on_a_noise_free_free_motion_the_prediction_is_the_closed_form() -> None:
+    """A constant tension, the mass released off its equilibrium: after the filter has
+    converged, the prediction h ahead is the closed form's θ_w there, to the micro-radian."""
+    tension = 6.0
+    t = np.arange(0, 20, DT)
+    x = free_motion(t, tension, x0=0.25, v0=0.0)
+    m = model()
+    theta = np.array([m.wheel_angle(xi, tension) for xi in x])
+    f = KalmanPredictor(m, force_noise=0.01, position_noise=1e-6)
+    state = f.initial_state(0.0, theta[0], tension)
+    errors = []
+    for k in range(1, t.size):
+        state = f.step(state, t[k], theta[k], tension)
+        if t[k] > 5.0:
+            truth = m.wheel_angle(float(free_motion(np.array([t[k] + H]), tension, 0.25,
+                                                    0.0)[0]), tension)
+            errors.append(f.predict(state, H) - truth)
+    assert np.max(np.abs(errors)) < 1e-6
+    # the velocity estimate is the closed form's too
+    v_true = (free_motion(np.array([t[-1] + 1e-6]), tension, 0.25, 0.0)[0]
+              - free_motion(np.array([t[-1] - 1e-6]), tension, 0.25, 0.0)[0]) / 2e-6
+    assert state.s[1] == pytest.approx(v_true, abs=1e-5)
+
+
+def test_on_noisy_samples_the_model_predicts_better_than_the_polynomial() -> None:
+    """White measurement noise on the wheel angle of the mass's free motion: the thesis'
+    cubic over 6 samples amplifies it by the norm of its weights; the filter averages it with
+    the model. Both see the same samples."""
+    rng = np.random.default_rng(3)
+    tension = 6.0
+    t = np.arange(0, 60, DT)
+    m = model()
+    x = free_motion(t, tension, x0=0.25, v0=0.0)
+    theta = np.array([m.wheel_angle(xi, tension) for xi in x])
+    sigma = 2e-4  # rad: 10 µm of the mass
+    noisy = theta + sigma * rng.standard_normal(t.size)
+    truth = np.interp(t + H, t, theta)
+    w = polynomial_weights(3, 6, H, DT)
+    poly = np.array([w @ noisy[k - 5:k + 1] for k in range(5, t.size)])
+    f = KalmanPredictor(m, force_noise=0.05, position_noise=R * sigma)
+    state = f.initial_state(0.0, noisy[0], tension)
+    kal = []
+    for k in range(1, t.size):
+        state = f.step(state, t[k], noisy[k], tension)
+        kal.append(f.predict(state, H))
+    keep = slice(500, -10)
+    e_poly = (poly - truth[5:])[keep]
+    e_kal = (np.array(kal) - truth[1:])[keep]
+    rms_poly, rms_kal = float(np.sqrt(np.mean(e_poly**2))), float(np.sqrt(np.mean(e_kal**2)))
+    # the polynomial: the noise times the norm of its weights (and a little model error)
+    assert rms_poly == pytest.approx(sigma * float(np.linalg.norm(w)), rel=0.1)
+    print(f"noisy samples: prediction error rms, polynomial {rms_poly:.2e}, "
+          f"kalman {rms_kal:.2e} rad")
+    assert rms_kal < 0.5 * rms_poly, (rms_kal, rms_poly)
+
+
+def test_a_missing_angle_is_a_prior_and_a_missing_tension_holds_the_last() -> None:
+    m = model()
+    f = KalmanPredictor(m, force_noise=0.1, position_noise=1e-5)
+    s0 = f.initial_state(0.0, 0.0, 4.0)
+    prior = f.step(s0, DT, math.nan, 4.0)
+    phi, gamma = m.discrete(DT)
+    np.testing.assert_allclose(prior.s, phi @ s0.s + gamma * 4.0)
+    assert prior.P[0, 0] > s0.P[0, 0]  # no measurement: more uncertain
+    held = f.step(s0, DT, 0.0, math.nan)
+    assert held.tension == 4.0
+    with pytest.raises(ValueError, match="increasing time"):
+        f.step(held, DT, 0.0, 4.0)
+    with pytest.raises(ValueError, match="horizon"):
+        f.predict(held, -0.01)
+    with pytest.raises(ValueError, match="force_noise"):
+        KalmanPredictor(m, force_noise=0.0, position_noise=1e-5)
+    with pytest.raises(ValueError, match="m_P"):
+        model(m_P=0.0)
+
+
+def test_the_registry_names_every_choice_and_refuses_an_unknown_one() -> None:
+    from rthm.config import PredictorConfig
+
+    kind = next(f for f in dataclasses.fields(PredictorConfig) if f.name == "kind")
+    assert set(predictors.PREDICTORS) == set(kind.metadata["choices"])
+    _, cfg = resolve("hybrid_case1")
+    odd = dataclasses.replace(cfg, predictor=dataclasses.replace(cfg.predictor, kind="spline"))
+    with pytest.raises(ValueError, match=r"unknown predictor\.kind 'spline'"):
+        predictors.build(odd, 0.1)
+    with pytest.raises(ConfigError, match=r"predictor\.kind"):
+        resolve("hybrid_case1", ["predictor.kind=spline"])
+
+
+@pytest.mark.parametrize(("case", "extra"), [("fixed_chirp", []),
+                                             ("hybrid_case1", ["run.mode=free_decay",
+                                                               "rig.x0=0.05"])])
+def test_the_model_is_refused_where_the_wheel_does_not_follow_the_mass(
+        case: str, extra: list[str]) -> None:
+    _, cfg = resolve(case)
+    if case == "fixed_chirp":
+        assert cfg.rig.mass_fixed
+    with pytest.raises(ConfigError, match=r"predictor\.kind = kalman"):
+        resolve(case, [*extra, "predictor.kind=kalman"])
+
+
+def _prediction_error(kind: str) -> float:
+    _, cfg = resolve("hybrid_case1", ["run.duration=60", f"predictor.kind={kind}",
+                                      "predictor.horizon_source=typed"])
+    s = mil.run(cfg).signals
+    t, h = s["t"], cfg.predictor.horizon
+    truth = np.interp(t + h, t, s["theta_w"])
+    keep = (t > 5.0) & (t < t[-1] - h)
+    return float(np.sqrt(np.mean((s["theta_w_pred"] - truth)[keep] ** 2)))
+
+
+def test_in_mil_case_one_the_model_predicts_the_wheel_better_than_the_polynomial() -> None:
+    """The wheel angle predicted by the typed horizon against the one it then had, over a
+    Case I run on the virtual rig: the model's prediction (with the observed tension) is
+    closer than the thesis' polynomial's (measured: 4.1e-4 against 9.1e-4 rad rms)."""
+    poly, kal = _prediction_error("polynomial"), _prediction_error("kalman")
+    print(f"Case I, 60 s: wheel-angle prediction error rms, polynomial {poly:.3e} rad, "
+          f"kalman {kal:.3e} rad")
+    assert kal < 0.75 * poly
