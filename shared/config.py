@@ -223,6 +223,16 @@ class ControllerConfig:
                           "below it", lo=0.0)
     force_max: float = _p(20.0, "N", "maximum force (7.3: forces up to 20 N)", lo=0.0,
                           lo_open=True)
+    friction_coulomb: float = _p(0.0, "Nm", "friction compensation: the wheel's Coulomb "
+                                 "friction torque, added to the feedforward at the predicted "
+                                 "wheel speed (rthm.blocks.friction; 0 = off; the virtual rig's "
+                                 "is rig.friction_coulomb)", lo=0.0, hi=1.0)
+    friction_viscous: float = _p(0.0, "Nm s/rad", "friction compensation: the wheel's viscous "
+                                 "friction (0 = off; the virtual rig's is rig.friction_viscous)",
+                                 lo=0.0, hi=1.0)
+    friction_speed: float = _p(0.05, "rad/s", "friction compensation: the wheel speed over "
+                               "which the Coulomb term's sign is smoothed (tanh)", lo=0.0,
+                               lo_open=True, hi=10.0)
     rate_max: float = _p(8.0, "rad/s", "slew limit of the motor command; the force window "
                          "[force_min, force_max] has priority (the command jumps into it when "
                          "it is out of slew reach)", lo=0.0, lo_open=True)

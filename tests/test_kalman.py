@@ -176,3 +176,59 @@ def test_in_mil_case_one_the_model_predicts_the_wheel_better_than_the_polynomial
     print(f"Case I, 60 s: wheel-angle prediction error rms, polynomial {poly:.3e} rad, "
           f"kalman {kal:.3e} rad")
     assert kal < 0.75 * poly
+
+
+# -- friction compensation (rthm.blocks.friction) -------------------------------------------
+def test_the_friction_torque_is_coulomb_smoothed_plus_viscous() -> None:
+    from rthm.blocks.friction import FrictionModel
+
+    f = FrictionModel(coulomb=0.001, viscous=2e-4, speed=0.05)
+    assert f.torque(0.0) == 0.0
+    assert f.torque(1.0) == pytest.approx(0.001 * math.tanh(20.0) + 2e-4, rel=1e-12)
+    assert f.torque(-1.0) == pytest.approx(-f.torque(1.0), rel=1e-12)
+    assert f.torque(0.05) == pytest.approx(0.001 * math.tanh(1.0) + 1e-5, rel=1e-12)
+    assert f.torque(math.nan) == 0.0
+    assert not FrictionModel(coulomb=0.0, viscous=0.0, speed=0.05).active
+    with pytest.raises(ValueError, match="speed"):
+        FrictionModel(coulomb=0.001, viscous=0.0, speed=0.0)
+
+
+def test_the_compensation_is_the_torque_at_the_predicted_speed_over_the_radius() -> None:
+    from rthm.blocks.friction import FrictionCompensator, FrictionModel
+
+    model = FrictionModel(coulomb=0.001, viscous=2e-4, speed=0.05)
+    comp = FrictionCompensator(model, r=0.05)
+    assert comp.force(0.0, 0.10) == 0.0  # no speed yet
+    assert comp.force(0.02, 0.11) == pytest.approx(model.torque(0.5) / 0.05, rel=1e-12)
+    assert comp.force(0.04, 0.11) == 0.0  # at rest
+    assert comp.force(0.04, 0.12) == 0.0  # out of order: restarts
+    assert comp.force(0.06, math.nan) == 0.0
+    assert comp.force(0.08, 0.12) == 0.0  # after a gap: no speed from across it
+    assert comp.force(0.10, 0.118) == pytest.approx(model.torque(-0.1) / 0.05, rel=1e-12)
+
+
+def _decay_damping(horizon: float, *extra: str) -> float:
+    _, cfg = resolve("decay_following", ["predictor.horizon_source=typed",
+                                         f"predictor.horizon={horizon}", *extra])
+    return float(mil.run(cfg).kpis["decay"]["zeta"])
+
+
+def test_with_the_friction_compensated_the_decay_shows_the_delay_and_the_mass_alone() -> None:
+    """The following-mode decay (12.1.2) on the virtual rig with its own wheel friction:
+    plain, the friction damps the mass many times its own ζ_P; with the rig's Coulomb and
+    viscous friction compensated, what is left is the mass's ζ_P and the delay's added damping
+    (12.3): linear in the horizon with the slope k_s/(2 r² ω0 m_P), ζ_P near the loop's
+    equivalent delay (44.9 ms in MIL, docs/virtual-rig.md)."""
+    comp = ("controller.friction_coulomb=0.001", "controller.friction_viscous=2e-4")
+    _, cfg = resolve("decay_following")
+    p = cfg.rig
+    omega0 = math.sqrt(p.k_P / p.m_P)
+    slope = p.k_s / (2 * p.r**2 * omega0 * p.m_P)  # dζ/dh of (12.3) [1/s]
+    plain = _decay_damping(0.045)
+    lo, hi = _decay_damping(0.044, *comp), _decay_damping(0.045, *comp)
+    print(f"decay_following: ζ {plain:.4f} plain, {hi:.4f} compensated at h = 45 ms "
+          f"(ζ_P {p.zeta_P}); compensated slope {(lo - hi) / 0.001:.2f} /s, (12.3) "
+          f"{slope:.2f} /s")
+    assert plain > 20 * p.zeta_P  # the friction's damping, uncompensated
+    assert abs(hi - p.zeta_P) < 0.002
+    assert (lo - hi) / 0.001 == pytest.approx(slope, rel=0.2)

@@ -16,6 +16,7 @@ import numpy as np
 
 from rthm.blocks.calibration import SensorCalibration
 from rthm.blocks.controller import ForceController, ForceControllerParams
+from rthm.blocks.friction import FrictionCompensator, FrictionModel
 from rthm.blocks.horizon import HorizonEstimator
 from rthm.blocks.observers import BiasObserver, ForceObserver
 from rthm.blocks.predictor import polynomial_weights
@@ -369,7 +370,9 @@ class ReferenceBuffer:
 
 
 class Actuation:
-    """Force controller (8.2 + 8.3) with the reference predictor of the load-case modes."""
+    """Force controller (8.2 + 8.3) with the reference predictor of the load-case modes and,
+    when ``controller.friction_*`` are set, the wheel's friction compensated in the
+    feedforward (:mod:`rthm.blocks.friction`)."""
 
     def __init__(self, config: Config) -> None:
         c = config
@@ -392,6 +395,10 @@ class Actuation:
                                           c.predictor.horizon, c.loop.period)
         self.history = np.zeros(c.predictor.samples)
         self.count = 0
+        friction = FrictionModel(coulomb=c.controller.friction_coulomb,
+                                 viscous=c.controller.friction_viscous,
+                                 speed=c.controller.friction_speed)
+        self.friction = FrictionCompensator(friction, r=c.rig.r) if friction.active else None
 
     def enable(self, theta_M: float) -> None:
         self.state = self.controller.enable(self.controller.initial_state(theta_M),
@@ -412,6 +419,8 @@ class Actuation:
         """Motor angle target [rad]: θ_M,ref = F_ff·r/k_s + θ̂_w(t+h) + PID (8.2, 8.3)."""
         if self.state is None:
             self.enable(est.theta_M)
+        if self.friction is not None:  # τ̂_f(ω̂)/r: the spring delivers the friction too
+            force_ff = force_ff + self.friction.force(est.t, est.theta_w_pred)
         self.state, command, _ = self.controller.step(
             self.state, force_ref=force_ref, force_ff=force_ff, theta_w=est.theta_w_pred,
             force_hat=est.force_hat,
