@@ -70,6 +70,13 @@ SUMMARY_FIELDS: dict[str, tuple[str, str]] = {
     "predictor_gain": ("–", "predictor gain |H| at those frequencies"),
     "predictor_phase_error": ("deg", "predictor phase error ∠H − ωh at those frequencies"),
     "tracking_bandwidth": ("Hz", "−3 dB bandwidth of F/F_ref (8.3.2); null if none below 100 Hz"),
+    "mode_frequencies": ("Hz", "each mode's frequency in the loop (hybrid_modes: the predictor, "
+                         "the delays, the motor lag, the wheel's inertia and its viscous "
+                         "friction left uncompensated; Coulomb friction left out)"),
+    "mode_frequency_shifts": ("–", "each mode's frequency in the loop relative to the "
+                              "baseline's, minus 1"),
+    "mode_damping": ("–", "each mode's damping ratio in the loop; negative means unstable"),
+    "mode_damping_added": ("–", "each mode's damping ratio in the loop minus the baseline's"),
 }
 
 _DEFAULTS: dict[str, dict[str, float]] = {
@@ -436,6 +443,7 @@ def analysis_summary(config: Mapping[str, Any]) -> dict[str, Any]:
         dt=p.period,
         freqs=PREDICTOR_CHECK_FREQS,
     )
+    modes = hybrid_modes(config)
     return {
         "pure_delay": p.pure_delay(),
         "network_round_trip": p.network_round_trip(),
@@ -457,7 +465,140 @@ def analysis_summary(config: Mapping[str, Any]) -> dict[str, Any]:
         "predictor_gain": [float(g) for g in gain],
         "predictor_phase_error": [float(e) for e in phase_error],
         "tracking_bandwidth": _tracking_bandwidth(p),
+        "mode_frequencies": [m["freq"] for m in modes],
+        "mode_frequency_shifts": [m["freq_shift"] for m in modes],
+        "mode_damping": [m["damping"] for m in modes],
+        "mode_damping_added": [m["damping_added"] for m in modes],
     }
+
+
+def _loop_response(p: _Params, config: Mapping[str, Any], s: complex,
+                   extra_delay: float) -> complex:
+    """Q(s): what the actuation makes of the mass's motion (the predictor's response, then
+    the sampling T/2, the computation, the motor's dead time and lag); 1 for an ideal loop."""
+    kind = str(_section(config, "predictor").get("kind", "polynomial"))
+    if kind == "polynomial" and p.horizon > 0:
+        w = polynomial_weights(p.degree, p.samples, p.horizon, p.period)
+        ages = (p.samples - 1 - np.arange(p.samples)) * p.period
+        lead = complex(np.sum(w * np.exp(-s * ages)))
+    else:  # a model's prediction: taken as exact, a pure lead by the horizon
+        lead = complex(np.exp(s * p.horizon))
+    delay = p.pure_delay() + extra_delay
+    return lead * complex(np.exp(-s * delay)) / (1.0 + s * p.lag)
+
+
+def hybrid_modes(config: Mapping[str, Any], *, extra_delay: float = 0.0,
+                 amplitude: float | None = None) -> list[dict[str, float]]:
+    """Each coupled mode of the hybrid test as the loop changes it: its frequency and damping
+    ratio against the baseline's (the design aid of issue 12).
+
+    The physical mass feels, instead of the substructure's force F_N = G(s)·x (G from the
+    model ``substructure.kind`` names, in model scale; 0 outside ``run.mode = hybrid``, where
+    the force is a load case and the mass's own mode is the one), the tension the actuation
+    makes:
+
+        (m_P + J_w/r²)·s² + b_P·s + k_P − G(s)·Q(s) − (k_s/r²)·(Q(s) − 1) + (c_v + c_c)·s = 0
+
+    - Q(s), the loop's response to the mass's motion: the predictor (the polynomial's exact
+      response Σ w_k e^{−s(m−1−k)T}; a model's taken as the pure lead e^{sh}), the sampling
+      T/2, the computation, the motor's dead time (``extra_delay`` more: the virtual rig's
+      physics step, −rig.dt, docs/virtual-rig.md) and its first-order lag. Both the
+      substructure's reference and the feedforward's wheel angle go through it; the second
+      term is (12.3)'s force error, (k_s/r²)(x(t − h_net) − x(t)), in general form.
+    - J_w/r², the wheel's inertia, which the spring accelerates with the mass (the
+      feedforward does not ask for it: about 2 % lower in frequency on the thesis rig).
+    - c_v = (rig.friction_viscous − controller.friction_viscous)/r², the wheel's viscous
+      friction left uncompensated, seen at the wire.
+    - c_c = 4·τ_c/(π·r²·A·ω), the Coulomb friction left uncompensated as the equivalent
+      damper of a motion of ``amplitude`` A [m] at the mode (describing function); left out
+      when ``amplitude`` is None.
+
+    With the mass clamped (``rig.mass_fixed``) there is no mode: []. In a free decay the wire
+    is detached and the loop does not touch the mass: the baseline's mode.
+
+    The roots are followed by Newton's method from the baseline's (Q = 1, no friction), the
+    loop's terms brought in over ten steps.
+
+    Returns
+    -------
+    list of dict, one per mode, ascending: ``freq_baseline``, ``freq`` [Hz], ``freq_shift``
+    (relative), ``damping_baseline``, ``damping``, ``damping_added`` [–].
+    """
+    p = _Params(config)
+    rig = _section(config, "rig")
+    ctrl = _section(config, "controller")
+    mode = str(_section(config, "run").get("mode", "hybrid"))
+    if bool(rig.get("mass_fixed", False)):
+        return []  # a clamped mass has no mode
+    if mode == "hybrid":
+        sub = {k: v for k, v in _section(config, "substructure").items()
+               if not isinstance(v, Mapping)}
+        try:
+            table = models.table({k: v if k == "kind" else float(v) for k, v in sub.items()})
+            model = models.build(table, p.period, scale=table.scale)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"substructure: {exc}") from exc
+        A, B, C, D = model.A, model.B[:, 1], model.C[0], float(model.D[0, 1])
+    else:  # a load case: the force does not follow the mass, the mass's own mode only
+        A, B, C, D = np.zeros((0, 0)), np.zeros(0), np.zeros(0), 0.0
+    n = A.shape[0]
+    k_P = p.m_P * p.omega0**2
+    b_P = 2.0 * p.zeta_P * math.sqrt(k_P * p.m_P)
+    c_v = max(float(rig.get("friction_viscous", 2.0e-4))
+              - float(ctrl.get("friction_viscous", 0.0)), 0.0) / p.r**2
+    tau_c = max(float(rig.get("friction_coulomb", 1.0e-3))
+                - float(ctrl.get("friction_coulomb", 0.0)), 0.0)
+    stiff = p.k_s / p.r**2
+
+    def G(s: complex) -> complex:
+        if n == 0:
+            return complex(D)
+        return complex(C @ np.linalg.solve(s * np.eye(n) - A, B) + D)
+
+    def f(s: complex, weight: float) -> complex:
+        q = 1.0 + weight * (_loop_response(p, config, s, extra_delay) - 1.0)
+        damper = weight * c_v
+        if amplitude is not None and tau_c > 0:
+            damper += weight * 4.0 * tau_c / (math.pi * p.r**2 * amplitude * max(abs(s.imag),
+                                                                                   1e-9))
+        mass = p.m_P + weight * p.J_w / p.r**2
+        return (mass * s * s + (b_P + damper) * s + k_P - G(s) * q - stiff * (q - 1.0))
+
+    # the baseline's modes: the coupled state matrix's oscillating eigenvalues
+    full = np.zeros((n + 2, n + 2))
+    full[0, 1] = 1.0
+    full[1, 0] = (-k_P + D) / p.m_P
+    full[1, 1] = -b_P / p.m_P
+    full[1, 2:] = C / p.m_P
+    full[2:, 0] = B
+    full[2:, 2:] = A
+    roots = sorted((lam for lam in np.linalg.eigvals(full) if lam.imag > 0), key=abs)
+    # wire detached (free decay): the loop does not touch the mass
+    last = 0.0 if mode == "free_decay" else 1.0
+    out = []
+    for lam0 in roots:
+        lam = complex(lam0)
+        for step in range(1, 11):
+            weight = last * step / 10.0
+            for _ in range(50):
+                eps = 1e-7 * max(abs(lam), 1.0)
+                value = f(lam, weight)
+                slope = (f(lam + eps, weight) - f(lam - eps, weight)) / (2 * eps)
+                move = value / slope
+                lam -= move
+                if abs(move) < 1e-12 * max(abs(lam), 1.0):
+                    break
+        f_base, f_run = abs(lam0) / (2 * math.pi), abs(lam) / (2 * math.pi)
+        z_base, z_run = -lam0.real / abs(lam0), -lam.real / abs(lam)
+        if not np.isfinite(lam) or abs(f(lam, last)) > 1e-6 * max(abs(f(lam0, last)), 1.0):
+            lam = complex(math.nan, math.nan)  # the root was lost on the way: not predicted
+        f_base, f_run = abs(lam0) / (2 * math.pi), abs(lam) / (2 * math.pi)
+        z_base, z_run = -lam0.real / abs(lam0), -lam.real / abs(lam)
+        out.append({"freq_baseline": float(f_base), "freq": float(f_run),
+                    "freq_shift": float(f_run / f_base - 1.0),
+                    "damping_baseline": float(z_base), "damping": float(z_run),
+                    "damping_added": float(z_run - z_base)})
+    return out
 
 
 def _coupled_frequencies(config: Mapping[str, Any], p: _Params, k_P: float,
