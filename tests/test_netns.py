@@ -122,7 +122,8 @@ def test_two_hosts_in_network_namespaces_through_the_delay_proxy(
     )
     out_rig, out_model = tmp_path / "rig", tmp_path / "model"
     py = [sys.executable, "-m"]
-    common = ["--case", "hybrid_case1", "--duration", str(DURATION), "--startup", str(STARTUP),
+    # the multi-degree-of-freedom model across the two hosts (issue 12, acceptance 4)
+    common = ["--case", "hybrid_two_body", "--duration", str(DURATION), "--startup", str(STARTUP),
               *loop_priority()]
     procs: list[subprocess.Popen[str]] = []
 
@@ -157,6 +158,15 @@ def test_two_hosts_in_network_namespaces_through_the_delay_proxy(
     assert (out_rig / "report.html").is_file()
     kpis = json.loads((out_rig / "kpis.json").read_text())
     assert math.isfinite(kpis["x_P_nrmse"])
+    # its baseline's three coupled modes, each in the per-mode table (the low one needs a
+    # longer record than the test: named as not judged)
+    modes = kpis["validity"]["modes"]
+    assert [round(m["freq_model"], 3) for m in modes] == [0.09, 0.331, 0.529]
+    assert sum(m["judged"] for m in modes) >= 2
+    assert math.isfinite(kpis["x_N_nrmse"])
+    report = (out_rig / "report.html").read_text()
+    assert "Validity per mode" in report
+    assert all(f"<tr><td>{i}</td>" in report for i in (1, 2, 3))
     # the proxy was in the loop: the force reference came back at least 2·delay late
     assert kpis["latency"]["median"] >= 2 * DELAY
     counts = re.search(r"(\d+) connection\(s\), (\d+) bytes up, (\d+) bytes down", proxy_out)
