@@ -170,9 +170,12 @@ class PredictorConfig:
                                                                                 "kalman"))
     force_noise: float = _p(0.5, "N", "kalman: standard deviation of the force the mass's "
                             "model leaves out (friction, a model a little off); larger trusts "
-                            "the samples more", lo=0.0, lo_open=True, hi=100.0)
+                            "the samples more", lo=0.001, hi=100.0)
     position_noise: float = _p(0.00005, "m", "kalman: standard deviation of the measured "
-                               "position (encoder and observers)", lo=0.0, lo_open=True, hi=1.0)
+                               "position (encoder and observers); at least 0.1 µm (a filter "
+                               "that takes the samples for exact loses its speed estimate to "
+                               "rounding)",
+                               lo=1e-7, hi=1.0)
     degree: int = _p(3, "-", "polynomial degree n (odd; 3 in the thesis, 9.3.1)", lo=0, hi=10)
     samples: int = _p(6, "-", "number of samples m in the least-squares fit (> degree)", lo=1,
                       hi=1000)
@@ -226,13 +229,13 @@ class ControllerConfig:
     friction_coulomb: float = _p(0.0, "Nm", "friction compensation: the wheel's Coulomb "
                                  "friction torque, added to the feedforward at the predicted "
                                  "wheel speed (rthm.blocks.friction; 0 = off; the virtual rig's "
-                                 "is rig.friction_coulomb)", lo=0.0, hi=1.0)
+                                 "is rig.friction_coulomb)", lo=0.0, hi=0.1)
     friction_viscous: float = _p(0.0, "Nm s/rad", "friction compensation: the wheel's viscous "
                                  "friction (0 = off; the virtual rig's is rig.friction_viscous)",
-                                 lo=0.0, hi=1.0)
+                                 lo=0.0, hi=0.1)
     friction_speed: float = _p(0.05, "rad/s", "friction compensation: the wheel speed over "
-                               "which the Coulomb term's sign is smoothed (tanh)", lo=0.0,
-                               lo_open=True, hi=10.0)
+                               "which the Coulomb term's sign is smoothed (tanh)", lo=0.001,
+                               hi=10.0)
     rate_max: float = _p(8.0, "rad/s", "slew limit of the motor command; the force window "
                          "[force_min, force_max] has priority (the command jumps into it when "
                          "it is out of slew reach)", lo=0.0, lo_open=True)

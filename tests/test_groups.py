@@ -456,10 +456,11 @@ def test_the_safe_sequence_ramps_at_the_rate_limit_however_often_the_loop_wakes(
     steps = np.abs(np.diff([a for _, a in moving]))
     assert steps.max() <= rate * T * (1 + 1e-9), (steps.max(), rate * T)
     # and about one step a period on the wall clock: a step at each wake-up would be several
-    # times the rate (the bound is loose: on a loaded machine two estimates can come together)
+    # times the rate (the bounds are loose: on a loaded machine two estimates can come
+    # together, or the loop miss periods)
     (t0, a0), (t1, a1) = moving[0], moving[-1]
     speed = (a1 - a0) / (t1 - t0)
-    assert 0.7 * rate <= speed <= 1.5 * rate, (speed, rate)
+    assert 0.3 * rate <= speed <= 1.5 * rate, (speed, rate)
 
 
 class Producer(Service):

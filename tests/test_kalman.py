@@ -171,7 +171,7 @@ def _prediction_error(kind: str) -> float:
 def test_in_mil_case_one_the_model_predicts_the_wheel_better_than_the_polynomial() -> None:
     """The wheel angle predicted by the typed horizon against the one it then had, over a
     Case I run on the virtual rig: the model's prediction (with the observed tension) is
-    closer than the thesis' polynomial's (measured: 4.1e-4 against 9.1e-4 rad rms)."""
+    closer than the thesis' polynomial's (measured: 4.3e-4 against 9.4e-4 rad rms)."""
     poly, kal = _prediction_error("polynomial"), _prediction_error("kalman")
     print(f"Case I, 60 s: wheel-angle prediction error rms, polynomial {poly:.3e} rad, "
           f"kalman {kal:.3e} rad")
@@ -232,3 +232,67 @@ def test_with_the_friction_compensated_the_decay_shows_the_delay_and_the_mass_al
     assert plain > 20 * p.zeta_P  # the friction's damping, uncompensated
     assert abs(hi - p.zeta_P) < 0.002
     assert (lo - hi) / 0.001 == pytest.approx(slope, rel=0.2)
+
+
+def _free_motion_samples(seconds: float, jitter: float = 0.0, seed: int = 5) -> tuple[
+        np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    t = np.arange(0, seconds, DT) + jitter * rng.uniform(-1, 1, round(seconds / DT))
+    t[0] = 0.0
+    m = model()
+    theta = np.array([m.wheel_angle(x, 6.0) for x in free_motion(t, 6.0, x0=0.25, v0=0.0)])
+    return t, theta
+
+
+def test_a_force_ring_glitch_barely_moves_the_prediction() -> None:
+    """One sample of 500 N (a glitch of the force ring): held over the horizon, the filter's
+    tension would move the prediction by radians; clipped to the force window and to what the
+    spring can change in a sample, it moves it by hundredths at most."""
+    _, cfg = resolve("hybrid_case1", ["predictor.kind=kalman"])
+    x_ref = model().x_ref
+    t, theta = _free_motion_samples(12.0)
+    spike = 400
+
+    def predictions(glitch: float, *, guarded: bool) -> np.ndarray:
+        p = predictors.build(cfg, x_ref)
+        assert isinstance(p, predictors.Kalman)
+        out = []
+        for k in range(t.size):
+            tension = glitch if k == spike else 6.0
+            if guarded:
+                p.push(t[k], theta[k], tension)
+            else:  # the filter alone, as it would be without the guard
+                p.state = (p.filter.initial_state(t[k], theta[k], tension) if p.state is None
+                           else p.filter.step(p.state, t[k], theta[k], tension))
+                p.count += 1
+            out.append(p.predict(H))
+        return np.array(out)
+
+    clean = predictions(6.0, guarded=True)
+    raw = predictions(500.0, guarded=False)
+    guarded = predictions(500.0, guarded=True)
+    print(f"a 500 N glitch: prediction moved by {np.max(np.abs(raw - clean)):.3f} rad "
+          f"unguarded, {np.max(np.abs(guarded - clean)):.4f} rad guarded")
+    assert np.max(np.abs(raw - clean)) > 1.0
+    assert np.max(np.abs(guarded - clean)) < 0.03
+
+
+def test_at_the_smallest_position_noise_the_filter_stays_positive_and_accurate() -> None:
+    """predictor.position_noise at its lower bound, 2 minutes of samples with ±1 ms of clock
+    jitter: the covariance stays symmetric positive (the Joseph form) and the prediction stays
+    on the closed form."""
+    m = model()
+    f = KalmanPredictor(m, force_noise=0.5, position_noise=1e-7)
+    t, theta = _free_motion_samples(120.0, jitter=0.001)
+    state = f.initial_state(t[0], theta[0], 6.0)
+    worst = 0.0
+    for k in range(1, t.size):
+        state = f.step(state, t[k], theta[k], 6.0)
+        assert np.all(np.linalg.eigvalsh(state.P) > 0) and state.P[0, 1] == state.P[1, 0]
+        if t[k] > 100.0:
+            truth = m.wheel_angle(float(free_motion(np.array([t[k] + H]), 6.0, 0.25, 0.0)[0]),
+                                  6.0)
+            worst = max(worst, abs(f.predict(state, H) - truth))
+    assert worst < 1e-4, worst
+    with pytest.raises(ConfigError, match=r"predictor\.position_noise"):
+        resolve("hybrid_case1", ["predictor.position_noise=1e-9"])

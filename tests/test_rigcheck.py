@@ -85,7 +85,9 @@ def test_declined_at_the_prompt_nothing_is_enabled(
 def test_no_move_reads_sensors_only(rig: EmulatedRig, tmp_path: Path,
                                     capsys: pytest.CaptureFixture[str]) -> None:
     report = tmp_path / "report.json"
-    argv = ["rig", "check", str(_config(tmp_path, rig)), "--duration", "0.3", "--no-move",
+    # 1 s: the check reads the newest frame at its own rate, and the MAD of the 15 or so reads
+    # of 0.3 s scatters by about 30 % (3.3 mm for the 2 mm noise once, on a loaded machine)
+    argv = ["rig", "check", str(_config(tmp_path, rig)), "--duration", "1.0", "--no-move",
             "--json", str(report)]
     assert _main(argv) == 0
     assert "EN" not in rig.motion.log

@@ -46,6 +46,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg
 
+H = np.array([1.0, 0.0])  # the position is measured
+
 
 @dataclass(frozen=True, kw_only=True)
 class MassModel:
@@ -161,15 +163,19 @@ class KalmanPredictor:
         if not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"samples must come in increasing time (got {t!r} after "
                              f"{state.t!r})")
-        phi, gamma = self.model.discrete(round(dt, 9))
+        step = round(dt, 6)  # to the µs: a clock's jitter hits a bounded set of cached steps
+        phi, gamma = self.model.discrete(step)
         s = phi @ state.s + gamma * state.tension
-        P = phi @ state.P @ phi.T + self._q(dt)
+        P = phi @ state.P @ phi.T + self._q(step)
         tension = tension if math.isfinite(tension) else state.tension
         if math.isfinite(theta_w):
             y = self.model.position(theta_w, tension)
             K = P[:, 0] / (P[0, 0] + self.R)
             s = s + K * (y - s[0])
-            P = P - np.outer(K, P[0, :])
+            # Joseph form, (I − K·H)·P⁻·(I − K·H)ᵀ + K·R·Kᵀ: symmetric and positive whatever
+            # the rounding (the short form P⁻ − K·H·P⁻ loses it when R is small)
+            I_KH = np.eye(2) - np.outer(K, H)
+            P = I_KH @ P @ I_KH.T + self.R * np.outer(K, K)
             P = 0.5 * (P + P.T)
         return KalmanState(t=t, s=s, P=P, tension=tension)
 

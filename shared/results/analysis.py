@@ -89,11 +89,14 @@ _DEFAULTS: dict[str, dict[str, float]] = {
         "J_w": 1.875e-4,
         "motor_dead_time": 0.019,
         "motor_lag": 0.013,
+        "friction_coulomb": 1.0e-3,
+        "friction_viscous": 2.0e-4,
     },
     "loop": {"period": 0.02, "computation_delay": 0.004},
     "network": {"delay": 0.0},
     "predictor": {"degree": 3, "samples": 6, "horizon": 0.046},
-    "controller": {"kp": 0.0, "ki": 0.0, "kd": 0.0, "derivative_tau": 0.01},
+    "controller": {"kp": 0.0, "ki": 0.0, "kd": 0.0, "derivative_tau": 0.01,
+                   "friction_coulomb": 0.0, "friction_viscous": 0.0},
     "substructure": {"m_N": 0.5, "f0_N": 0.1, "zeta_N": 0.002, "scale": 1.0},
 }
 
@@ -465,11 +468,16 @@ def analysis_summary(config: Mapping[str, Any]) -> dict[str, Any]:
         "predictor_gain": [float(g) for g in gain],
         "predictor_phase_error": [float(e) for e in phase_error],
         "tracking_bandwidth": _tracking_bandwidth(p),
-        "mode_frequencies": [m["freq"] for m in modes],
-        "mode_frequency_shifts": [m["freq_shift"] for m in modes],
-        "mode_damping": [m["damping"] for m in modes],
-        "mode_damping_added": [m["damping_added"] for m in modes],
+        # a mode whose root was lost: null (JSON has no nan)
+        "mode_frequencies": [_or_none(m["freq"]) for m in modes],
+        "mode_frequency_shifts": [_or_none(m["freq_shift"]) for m in modes],
+        "mode_damping": [_or_none(m["damping"]) for m in modes],
+        "mode_damping_added": [_or_none(m["damping_added"]) for m in modes],
     }
+
+
+def _or_none(value: float) -> float | None:
+    return value if math.isfinite(value) else None
 
 
 def _loop_response(p: _Params, config: Mapping[str, Any], s: complex,
@@ -506,7 +514,7 @@ def hybrid_modes(config: Mapping[str, Any], *, extra_delay: float = 0.0,
       substructure's reference and the feedforward's wheel angle go through it; the second
       term is (12.3)'s force error, (k_s/r²)(x(t − h_net) − x(t)), in general form.
     - J_w/r², the wheel's inertia, which the spring accelerates with the mass (the
-      feedforward does not ask for it: about 2 % lower in frequency on the thesis rig).
+      feedforward does not ask for it: the physical mode about 1.6 % lower on the thesis rig).
     - c_v = (rig.friction_viscous − controller.friction_viscous)/r², the wheel's viscous
       friction left uncompensated, seen at the wire.
     - c_c = 4·τ_c/(π·r²·A·ω), the Coulomb friction left uncompensated as the equivalent
@@ -526,9 +534,10 @@ def hybrid_modes(config: Mapping[str, Any], *, extra_delay: float = 0.0,
     """
     p = _Params(config)
     rig = _section(config, "rig")
-    ctrl = _section(config, "controller")
     mode = str(_section(config, "run").get("mode", "hybrid"))
-    if bool(rig.get("mass_fixed", False)):
+    if amplitude is not None and not (math.isfinite(amplitude) and amplitude > 0):
+        raise ValueError(f"amplitude must be > 0 m and finite (got {amplitude!r})")
+    if rig.get("mass_fixed", False) is True:
         return []  # a clamped mass has no mode
     if mode == "hybrid":
         sub = {k: v for k, v in _section(config, "substructure").items()
@@ -544,10 +553,10 @@ def hybrid_modes(config: Mapping[str, Any], *, extra_delay: float = 0.0,
     n = A.shape[0]
     k_P = p.m_P * p.omega0**2
     b_P = 2.0 * p.zeta_P * math.sqrt(k_P * p.m_P)
-    c_v = max(float(rig.get("friction_viscous", 2.0e-4))
-              - float(ctrl.get("friction_viscous", 0.0)), 0.0) / p.r**2
-    tau_c = max(float(rig.get("friction_coulomb", 1.0e-3))
-                - float(ctrl.get("friction_coulomb", 0.0)), 0.0)
+    c_v = max(_param(config, "rig", "friction_viscous")
+              - _param(config, "controller", "friction_viscous"), 0.0) / p.r**2
+    tau_c = max(_param(config, "rig", "friction_coulomb")
+                - _param(config, "controller", "friction_coulomb"), 0.0)
     stiff = p.k_s / p.r**2
 
     def G(s: complex) -> complex:
@@ -576,6 +585,7 @@ def hybrid_modes(config: Mapping[str, Any], *, extra_delay: float = 0.0,
     # wire detached (free decay): the loop does not touch the mass
     last = 0.0 if mode == "free_decay" else 1.0
     out = []
+    found: list[complex] = []
     for lam0 in roots:
         lam = complex(lam0)
         for step in range(1, 11):
@@ -590,8 +600,13 @@ def hybrid_modes(config: Mapping[str, Any], *, extra_delay: float = 0.0,
                     break
         f_base, f_run = abs(lam0) / (2 * math.pi), abs(lam) / (2 * math.pi)
         z_base, z_run = -lam0.real / abs(lam0), -lam.real / abs(lam)
-        if not np.isfinite(lam) or abs(f(lam, last)) > 1e-6 * max(abs(f(lam0, last)), 1.0):
-            lam = complex(math.nan, math.nan)  # the root was lost on the way: not predicted
+        lost = (not np.isfinite(lam) or abs(f(lam, last)) > 1e-6 * max(abs(f(lam0, last)), 1.0)
+                or lam.imag <= 1e-9 * abs(lam)  # fell onto a real root: no longer a mode
+                or any(abs(lam - other) <= 1e-6 * abs(lam) for other in found))
+        if lost:  # the root was lost on the way (or is another mode's): not predicted
+            lam = complex(math.nan, math.nan)
+        else:
+            found.append(lam)
         f_base, f_run = abs(lam0) / (2 * math.pi), abs(lam) / (2 * math.pi)
         z_base, z_run = -lam0.real / abs(lam0), -lam.real / abs(lam)
         out.append({"freq_baseline": float(f_base), "freq": float(f_run),

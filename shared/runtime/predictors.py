@@ -103,26 +103,56 @@ class Polynomial:
 
 class Kalman:
     """The model's prediction (:mod:`rthm.blocks.kalman`) from the rig table's physical mass
-    (``rig.m_P``, ``rig.k_P``, ``rig.zeta_P``: on hardware, what ``rthm identify`` fitted)."""
+    (``rig.m_P``, ``rig.k_P``, ``rig.zeta_P``: on hardware, what ``rthm identify`` fitted).
 
-    def __init__(self, filter_: KalmanPredictor, *, period: float, warm_up: int) -> None:
+    The tension it is given (the force observer's, from the force ring) is what the
+    prediction holds over the horizon, so a glitch of the force ring would move the motor: it
+    is clipped to the force window ``[force_min, force_max]`` and moves by at most what the
+    spring can change in a sample, ``2·(k_s/r)·(ω_M,max + |ẋ̂|/r)·Δt`` (the motor at its
+    speed limit against the wheel at the mass's speed, twice over); a sample time that is not
+    finite or comes back in time is left out.
+    """
+
+    def __init__(self, filter_: KalmanPredictor, *, period: float, warm_up: int,
+                 force_window: tuple[float, float], spring: float, motor_speed: float) -> None:
         self.filter = filter_
         self.period = period
         self.warm_up = warm_up
+        self.force_window = force_window
+        self.spring = spring  # k_s/r [N/rad]
+        self.motor_speed = motor_speed  # [rad/s]
         self.state: KalmanState | None = None
         self.count = 0
         self.irregular = 0
+        self.limited = 0  # tensions clipped or rate-limited
+
+    def _tension(self, tension: float, dt: float) -> float:
+        if not math.isfinite(tension):
+            return tension  # the filter holds the last one
+        lo, hi = self.force_window
+        limited = min(max(tension, lo), hi)
+        if self.state is not None:
+            speed = abs(float(self.state.s[1])) / self.filter.model.r
+            step = 2.0 * self.spring * (self.motor_speed + speed) * dt
+            last = self.state.tension
+            limited = min(max(limited, last - step), last + step)
+        if limited != tension:
+            self.limited += 1
+        return limited
 
     def push(self, t: float, theta_w: float, tension: float) -> None:
+        if not math.isfinite(t):
+            return
         self.count += 1
         if self.state is None:
-            self.state = self.filter.initial_state(t, theta_w, tension)
+            self.state = self.filter.initial_state(t, theta_w, self._tension(tension, 0.0))
             return
         if not t > self.state.t:
             return  # a sample out of order: the filter keeps its state
-        if not abs(t - self.state.t - self.period) <= 1e-4 * self.period:
+        dt = t - self.state.t
+        if not abs(dt - self.period) <= 1e-4 * self.period:
             self.irregular += 1
-        self.state = self.filter.step(self.state, t, theta_w, tension)
+        self.state = self.filter.step(self.state, t, theta_w, self._tension(tension, dt))
 
     @property
     def warm(self) -> bool:
@@ -149,7 +179,9 @@ def _kalman(c: Config, x_ref: float) -> WheelPredictor:
                       T0=initial_tension(c))
     filter_ = KalmanPredictor(model, force_noise=c.predictor.force_noise,
                               position_noise=c.predictor.position_noise)
-    return Kalman(filter_, period=c.loop.period, warm_up=c.predictor.samples)
+    return Kalman(filter_, period=c.loop.period, warm_up=c.predictor.samples,
+                  force_window=(c.controller.force_min, c.controller.force_max),
+                  spring=p.k_s / p.r, motor_speed=p.motor_speed_max)
 
 
 #: ``predictor.kind`` → builder ``(config, x_ref [m])``

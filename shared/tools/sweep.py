@@ -51,7 +51,8 @@ def lookup(kpis: dict[str, Any], dotted: str) -> Any:
     for part in dotted.split("."):
         if isinstance(value, dict) and part in value:
             value = value[part]
-        elif isinstance(value, list) and part.isdigit() and int(part) < len(value):
+        elif isinstance(value, list) and part.isascii() and part.isdigit() \
+                and int(part) < len(value):
             value = value[int(part)]
         else:
             return None
