@@ -43,9 +43,18 @@ def progress_bar(desc: str, *, enabled: bool | None = None) -> Iterator[Callable
         bar.close()
 
 
+def _run_name(case: str, name: str) -> str:
+    """The default output folder's name: the case's, or for a run's own ``config.toml`` (a
+    rerun) the run folder's name and ``-rerun``."""
+    path = Path(case)
+    if path.name == "config.toml" and path.parent.name:
+        return f"{path.parent.name}-rerun"
+    return name
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from rthm.cases import resolve
-    from rthm.results.output import check_out_dir, summary_lines, write_run
+    from rthm.results.output import claim_out_dir, summary_lines, write_run
     from rthm.runtime import mil
 
     name, config = resolve(args.case, args.set)
@@ -59,8 +68,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         if event.t >= config.run.duration:
             raise ConfigError(f"--event {event.kind}@{event.t:g}: after the end of the run "
                               f"(run.duration = {config.run.duration:g} s)")
-    out = Path(args.out) if args.out else Path("runs") / name
-    check_out_dir(out)
+    out = claim_out_dir(Path(args.out) if args.out else None,
+                        Path("runs") / _run_name(args.case, name),
+                        replace=getattr(args, "replace", False))
     with progress_bar(f"run {name}") as update:
         result = mil.run(config, case=name, progress=update, events=args.event)
     report = write_run(result, out, report=not args.no_report)
@@ -78,15 +88,16 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     from rthm.cases import resolve
-    from rthm.results.output import check_out_dir
+    from rthm.results.output import claim_out_dir
     from rthm.tools import sweep
 
     name, config = resolve(args.case, args.set)
     grid = sweep.parse_grids(args.grid)
     metric = args.metric or sweep.DEFAULT_METRIC[config.run.mode]
     metrics = list(dict.fromkeys([metric, *args.also]))
-    out = Path(args.out) if args.out else Path("runs") / f"sweep_{name}"
-    check_out_dir(out)
+    out = claim_out_dir(Path(args.out) if args.out else None,
+                        Path("runs") / f"sweep_{_run_name(args.case, name)}",
+                        replace=getattr(args, "replace", False))
     n = 1
     for _, values in grid:
         n *= len(values)
@@ -262,7 +273,11 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--event", action="append", default=[], type=_event, metavar="KIND@S",
                     help="rehearse what the supervisor does: stop, estop, link-down or "
                          "estimates-lost at S seconds (repeatable)")
-    sp.add_argument("--out", help="output directory (default runs/CASE)")
+    sp.add_argument("--out", help="output directory (default runs/CASE, or a fresh runs/CASE-N "
+                    "when that holds a run; a rerun of DIR/config.toml: runs/DIR-rerun)")
+    sp.add_argument("--replace", action="store_true",
+                    help="clear the --out folder of the run it holds first (without it, a folder "
+                    "that holds a run is refused)")
     sp.add_argument("--no-report", action="store_true", help="skip figures and the HTML report")
     sp.set_defaults(func=cmd_run)
 
@@ -273,7 +288,10 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--also", action="append", default=[], metavar="KPI",
                     help="further KPI columns in the table")
     sp.add_argument("--jobs", type=int, default=None, help="worker processes (default: cores)")
-    sp.add_argument("--out", help="output directory (default runs/sweep_CASE)")
+    sp.add_argument("--out", help="output directory (default runs/sweep_CASE, or a fresh "
+                    "runs/sweep_CASE-N when that holds one)")
+    sp.add_argument("--replace", action="store_true",
+                    help="clear the --out folder of the sweep or run it holds first")
     sp.set_defaults(func=cmd_sweep)
 
     sp = sub.add_parser("config", help="show a resolved configuration or the key reference")
@@ -312,7 +330,11 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--startup", type=float, default=20.0,
                     help="the longest wait for every service of the deployment to come up "
                          "[s]; the test starts 3 s after the last one is up")
-    sp.add_argument("--out", help="output directory (default runs/launch_CASE)")
+    sp.add_argument("--out", help="output directory (default runs/launch_CASE, or a fresh "
+                    "runs/launch_CASE-N when that holds a run)")
+    sp.add_argument("--replace", action="store_true",
+                    help="clear the --out folder of the finished run it holds first (a running "
+                    "launch's folder is never touched)")
     sp.add_argument("--no-report", action="store_true")
     sp.set_defaults(func=cmd_launch)
 

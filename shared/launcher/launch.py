@@ -654,7 +654,10 @@ def cmd_launch(args: Any) -> int:
         sets.append(f"run.duration={args.duration}")
     name, config = resolve(args.case, sets)
     host = args.host or dep.orchestrator
-    out = Path(args.out) if args.out else Path("runs") / f"launch_{name}"
+    from rthm.results.output import check_out_dir, fresh_dir
+
+    out = Path(args.out) if args.out else fresh_dir(Path("runs") / f"launch_{name}")
+    check_out_dir(out)
     extra: dict[str, Any] = {}
     for text in args.service_set:
         key, _, raw = text.partition("=")
@@ -665,16 +668,16 @@ def cmd_launch(args: Any) -> int:
     extra = service_settings(dep, extra)  # before anything is written or moved
     if host in dep.hosts and "rig" in dep.hosts[host].services:
         check_ports(dep.hardware)
+    created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
-    lock = _claim(out)  # before anything in the folder is moved: it may be a running test's
-    old_log = out / "log"
-    if old_log.exists() and any(old_log.glob("*.mcap")):
-        # a rerun into the same folder keeps the previous raw log, once, as log.previous
-        previous = out / "log.previous"
-        if previous.exists():
-            shutil.rmtree(previous)
-        old_log.rename(previous)
-        print(f"rthm launch: moved the previous raw log to {previous}", file=sys.stderr)
+    lock = _claim(out)  # before anything in the folder is looked at: it may be a running test's
+    try:
+        _clear_for_launch(out, replace=getattr(args, "replace", False))
+    except ConfigError:
+        lock.close()
+        if created:
+            shutil.rmtree(out, ignore_errors=True)
+        raise
     launcher = Launcher(dep, host, config, out, startup=args.startup, service_settings=extra,
                         lock_fd=lock.fileno())
     try:
@@ -742,6 +745,28 @@ def _claim(out: Path) -> Any:
     handle.write(f"{os.getpid()}\n")
     handle.flush()
     return handle
+
+
+def _clear_for_launch(out: Path, *, replace: bool) -> None:
+    """A launch's folder (held by this launch's lock) must hold no other run: refused unless
+    ``replace``, then emptied but for the lock (docs/outputs.md: runs never mix)."""
+    from rthm.results.output import holds_run
+
+    others = [p for p in out.iterdir() if p.name != LOCK_FILE]
+    if not others:
+        return
+    found = holds_run(out)
+    if not found:
+        raise ConfigError(f"--out {out} holds files that are not an rthm run: nothing in it was "
+                          "touched; give an empty or new folder")
+    if not replace:
+        raise ConfigError(f"--out {out} holds another run ({', '.join(found)}): give --replace "
+                          "to clear it first, or another --out")
+    for child in others:
+        if child.is_dir() and not child.is_symlink():
+            shutil.rmtree(child)
+        else:
+            child.unlink()
 
 
 def _report_incomplete(launcher: Launcher, out: Path, config: Config, name: str, code: int,

@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -101,6 +102,65 @@ def check_out_dir(out: Path) -> None:
         raise ConfigError(f"--out {out} lies under {parent}, which is a file, not a directory")
     if not os.access(parent, os.W_OK | os.X_OK):
         raise ConfigError(f"--out {out} cannot be created: {parent} is not writable")
+
+
+#: What a folder that holds a run has (rthm run, sweep, launch): any one of these
+RUN_FILES = ("config.toml", "kpis.json", "report.html", "timeseries.csv", "sweep.csv", "log",
+             "logs")
+
+
+def holds_run(out: Path) -> list[str]:
+    """The names in ``out`` that show it holds a run ([]: none, or no such folder)."""
+    if not out.is_dir():
+        return []
+    return [name for name in RUN_FILES if (out / name).exists()]
+
+
+def fresh_dir(base: Path) -> Path:
+    """``base`` if it is missing or empty, else the first of ``base-2``, ``base-3``, … that is."""
+    candidate, n = base, 1
+    while candidate.exists() and (not candidate.is_dir() or any(candidate.iterdir())):
+        n += 1
+        candidate = base.with_name(f"{base.name}-{n}")
+    return candidate
+
+
+def claim_out_dir(out: Path | None, default: Path, *, replace: bool = False) -> Path:
+    """The folder a run is to write into, checked before the run starts; nothing is created.
+
+    - No ``--out`` (``out`` None): ``default``, or a fresh name beside it
+      (:func:`fresh_dir`) when that already holds something: runs never mix.
+    - ``--out`` that is missing or empty: it.
+    - ``--out`` that holds another run: refused, unless ``replace``; then its contents are
+      removed first, so that no file of the old run (a figure the new one does not draw, a
+      baseline it has not) is left beside the new one.
+    - ``--out`` that holds other files, not a run: refused, ``replace`` or not.
+
+    Raises
+    ------
+    ConfigError
+        One line naming the folder and what to do.
+    """
+    if out is None:
+        out = fresh_dir(default)
+        check_out_dir(out)
+        return out
+    check_out_dir(out)
+    if not out.is_dir() or not any(out.iterdir()):
+        return out
+    found = holds_run(out)
+    if not found:
+        raise ConfigError(f"--out {out} holds files that are not an rthm run: nothing in it was "
+                          "touched; give an empty or new folder")
+    if not replace:
+        raise ConfigError(f"--out {out} holds another run ({', '.join(found)}): give --replace "
+                          "to clear it first, or another --out")
+    for child in out.iterdir():
+        if child.is_dir() and not child.is_symlink():
+            shutil.rmtree(child)
+        else:
+            child.unlink()
+    return out
 
 
 def write_run(result: RunResult, out: Path, *, report: bool = True) -> Path | None:

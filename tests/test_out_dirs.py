@@ -1,0 +1,94 @@
+"""Output folders never mix runs (issue 13 item 4): a folder that holds a run is refused
+unless --replace (which clears it first), the default name goes fresh, a rerun of a run's
+config.toml goes to a folder of its own, and a failed start leaves no folder behind."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+from rthm.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+SHORT = ["--set", "run.duration=2", "--no-report"]
+
+
+def _names(folder: Path) -> set[str]:
+    return {p.name for p in folder.iterdir()}
+
+
+def test_a_folder_that_holds_a_run_is_refused_and_left_as_it_was(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "out"
+    assert main(["run", "hybrid_case1", "--out", str(out), *SHORT]) == 0
+    before = {p.name: p.stat().st_mtime_ns for p in out.iterdir()}
+    capsys.readouterr()
+    assert main(["run", "fixed_sine", "--out", str(out), *SHORT]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "holds another run" in err and "--replace" in err
+    assert {p.name: p.stat().st_mtime_ns for p in out.iterdir()} == before
+
+
+def test_replace_clears_the_old_run_first(tmp_path: Path) -> None:
+    """Everything of the old run goes, also what the new one would not overwrite: a report
+    (the new run writes none) and a file someone put in the folder."""
+    out = tmp_path / "out"
+    assert main(["run", "hybrid_case1", "--out", str(out), "--set", "run.duration=2"]) == 0
+    assert (out / "report.html").exists()
+    (out / "notes.txt").write_text("the operator's note, inside the run folder\n")
+    assert main(["run", "fixed_sine", "--out", str(out), "--replace", *SHORT]) == 0
+    assert not (out / "report.html").exists() and not (out / "notes.txt").exists()
+    assert "x_N" not in (out / "timeseries.csv").read_text().splitlines()[0]
+    assert 'mode = "force_tracking"' in (out / "config.toml").read_text()
+
+
+def test_a_folder_of_other_files_is_never_touched(tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "thesis"
+    out.mkdir()
+    (out / "chapter1.tex").write_text("\\chapter{Introduction}\n")
+    for extra in ([], ["--replace"]):
+        assert main(["run", "fixed_sine", "--out", str(out), *SHORT, *extra]) == 2
+        assert "not an rthm run" in capsys.readouterr().err
+    assert _names(out) == {"chapter1.tex"}
+
+
+def test_the_default_folder_goes_fresh_and_a_rerun_gets_its_own(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    for _ in range(2):
+        assert main(["run", "fixed_sine", *SHORT]) == 0
+    runs = tmp_path / "runs"
+    assert _names(runs) == {"fixed_sine", "fixed_sine-2"}
+    assert main(["run", str(runs / "fixed_sine" / "config.toml"), *SHORT]) == 0
+    assert (runs / "fixed_sine-rerun" / "kpis.json").is_file()
+    assert not (runs / "config").exists()
+    # the original is as it was: its config.toml read, never rewritten
+    assert _names(runs / "fixed_sine") == _names(runs / "fixed_sine-rerun")
+
+
+def test_a_failed_start_leaves_no_folder(tmp_path: Path) -> None:
+    out = tmp_path / "never"
+    assert main(["run", "fixed_sine", "--out", str(out), "--set", "run.duration=-1"]) == 2
+    assert main(["run", "no_such_case", "--out", str(out)]) == 2
+    assert not out.exists()
+
+
+def test_a_launch_into_a_finished_runs_folder_is_refused_before_anything_starts(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """No service is spawned (the check comes before): the launcher's own refusal, one line,
+    and the old run untouched; a folder it created for the refusal is removed again."""
+    out = tmp_path / "out"
+    assert main(["run", "hybrid_case1", "--out", str(out), *SHORT]) == 0
+    before = _names(out)
+    capsys.readouterr()
+    code = main(["launch", str(ROOT / "deploy" / "local.toml"), "--case", "hybrid_case1",
+                 "--duration", "5", "--out", str(out)])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "holds another run" in err and "--replace" in err
+    assert _names(out) - {".launch.lock"} == before
+    assert not (out / "services").exists() and not (out / "logs").exists()
+    assert os.listdir(tmp_path) == ["out"]
