@@ -15,10 +15,11 @@ $(BIN)/.installed: pyproject.toml
 	touch $@
 
 demo: $(BIN)/.installed
-	$(BIN)/rthm launch deploy/local.toml --case hybrid_case1 --duration 120 --out runs/hybrid_case1
+	$(BIN)/rthm launch deploy/local.toml --case hybrid_case1 --duration 120 --out runs/hybrid_case1 \
+	  --replace
 
 demo-mil: $(BIN)/.installed
-	$(BIN)/rthm run hybrid_case1 --out runs/hybrid_case1_mil
+	$(BIN)/rthm run hybrid_case1 --out runs/hybrid_case1_mil --replace
 
 # The multi-process tests (marker zenoh) run on wall-clock time: they run after the CPU-bound
 # rest, three at a time where SCHED_FIFO is granted (a launch's loop takes about a fifth of the
