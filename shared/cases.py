@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import difflib
+import re
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -119,13 +121,56 @@ def resolve(case: str, overrides: Iterable[str] = ()) -> tuple[str, Config]:
         path = Path(case)
         if not path.suffix and not path.exists():
             known = ", ".join(CASES)
-            raise ConfigError(f"unknown case {case!r} (built-in cases: {known}; or a .toml file)")
+            close = difflib.get_close_matches(case, list(CASES), n=1)
+            hint = f"did you mean {close[0]!r}? " if close else ""
+            raise ConfigError(f"unknown case {case!r} ({hint}built-in cases: {known}; or a "
+                              ".toml file)")
         data = load_toml(path)
         name = path.stem
+    overridden = set()
     for text in overrides:
         key, value = parse_override(text)
+        overridden.add(key)
         data = merge(data, {key: value})
-    return name, from_dict(data)
+    try:
+        return name, from_dict(data)
+    except ConfigError as exc:
+        if case in CASES:
+            raise
+        # a key of the file (not one --set gave): named with its line
+        raise ConfigError(_located(Path(case), str(exc), overridden)) from None
+
+
+_KEY_ERROR = re.compile(r"^(?:unknown key )?([A-Za-z_]\w*)\.([A-Za-z_]\w*)\b")
+_SECTION_ERROR = re.compile(r"^unknown section \[([^\]]+)\]")
+
+
+def _located(path: Path, message: str, overridden: set[str]) -> str:
+    """``FILE:LINE: message`` when the key (or section) the message names is on a line of the
+    file; the message alone when --set gave that key; ``FILE: message`` otherwise."""
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except (OSError, UnicodeDecodeError):
+        return f"{path}: {message}"
+    section = key = None
+    if m := _SECTION_ERROR.match(message):
+        section = m.group(1)
+    elif m := _KEY_ERROR.match(message):
+        section, key = m.groups()
+        if f"{section}.{key}" in overridden:
+            return message
+    current = ""
+    for number, raw in enumerate(lines, start=1):
+        line = raw.split("#", 1)[0].strip()
+        header = re.fullmatch(r"\[\s*([^\]]+?)\s*\]", line)
+        if header:
+            current = header.group(1)
+            if key is None and section is not None and current == section:
+                return f"{path}:{number}: {message}"
+            continue
+        if key is not None and current == section and re.match(rf"{re.escape(key)}\s*=", line):
+            return f"{path}:{number}: {message}"
+    return f"{path}: {message}"
 
 
 def describe() -> str:

@@ -400,9 +400,10 @@ def merge(base: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, An
     return out
 
 
-def _suggest(name: str, options: list[str]) -> str:
+def _suggest(name: str, options: list[str], prefix: str = "") -> str:
+    """`` (did you mean 'PREFIXclosest'?)`` for the closest of ``options``, or ""."""
     close = difflib.get_close_matches(name, options, n=1)
-    return f" (did you mean {close[0]!r}?)" if close else ""
+    return f" (did you mean {prefix + close[0]!r}?)" if close else ""
 
 
 def _coerce(key: str, value: Any, f: dataclasses.Field[Any]) -> Any:
@@ -477,7 +478,7 @@ def section_from_dict(name: str, cls: type, data: Mapping[str, Any]) -> Any:
     kwargs: dict[str, Any] = {}
     for key, value in data.items():
         if key not in known:
-            raise ConfigError(f"unknown key {name}.{key}{_suggest(key, list(known))}")
+            raise ConfigError(f"unknown key {name}.{key}{_suggest(key, list(known), name + '.')}")
         f = known[key]
         value = _coerce(f"{name}.{key}", value, f)
         _check_range(f"{name}.{key}", value, f.metadata)
@@ -490,7 +491,8 @@ def from_dict(data: Mapping[str, Any]) -> Config:
     sections: dict[str, Any] = {}
     for name, table in data.items():
         if name not in SECTIONS:
-            raise ConfigError(f"unknown section [{name}]{_suggest(name, list(SECTIONS))}")
+            hint = _suggest(name, list(SECTIONS)) or f" (sections: {', '.join(SECTIONS)})"
+            raise ConfigError(f"unknown section [{name}]{hint}")
         sections[name] = section_from_dict(name, SECTIONS[name], table)
     config = Config(**sections)
     validate(config)

@@ -75,7 +75,8 @@ def test_seed_changes_the_noise(tmp_path: Path) -> None:
     [
         (["run", "no_such_case"], "unknown case 'no_such_case'"),
         (["run", "missing.toml"], "no such case or file: missing.toml"),
-        (["run", "hybrid_case1", "--set", "rig.mP=2"], "unknown key rig.mP (did you mean 'm_P'?)"),
+        (["run", "hybrid_case1", "--set", "rig.mP=2"],
+         "unknown key rig.mP (did you mean 'rig.m_P'?)"),
         (["run", "hybrid_case1", "--set", "rgi.m_P=2"], "unknown section [rgi]"),
         (["run", "hybrid_case1", "--set", "rig.m_P=-1"], "rig.m_P must be > 0 kg (got -1.0)"),
         (["run", "hybrid_case1", "--set", "rig.m_P=heavy"], "rig.m_P must be a number"),

@@ -95,9 +95,12 @@ def test_settings_tables_reach_the_services_under_the_command_line(tmp_path: Pat
 
 @pytest.mark.parametrize("table, error", [
     ("[settings.actuaton]\nstaleness = 0.3\n", r"\[settings.actuaton\]: unknown service"),
-    ("[settings.actuation]\npriority = 120\n", "service.priority must be <= 99"),
-    ("[settings.actuation]\nstaleness = \"soon\"\n", "service.staleness must be a number"),
-    ("[settings.sensing]\nprioritty = 5\n", "unknown key service.prioritty"),
+    # each key named as the file has it
+    ("[settings.actuation]\npriority = 120\n", r"settings\.actuation\.priority must be <= 99"),
+    ("[settings.actuation]\nstaleness = \"soon\"\n",
+     r"settings\.actuation\.staleness must be a number"),
+    ("[settings.sensing]\nprioritty = 5\n",
+     r"unknown key settings\.sensing\.prioritty \(did you mean 'settings\.sensing\.priority'"),
     ("[settings.sensing]\nepoch = 5.0\n", "sensing.epoch is set by the launcher"),
 ])
 def test_bad_settings_fail_before_anything_starts(tmp_path: Path, table: str,

@@ -47,7 +47,8 @@ ROOT = Path(__file__).resolve().parents[1]
     ({"motor_timeout": 1e6}, "hardware.motor_timeout must be <= 2 s"),
     ({"angle_max": 1e5}, "hardware.angle_max must be <= 100 rad"),
     ({"node": 256}, "hardware.node must be <= 255"),
-    ({"motr_port": "/dev/x"}, "unknown key hardware.motr_port (did you mean 'motor_port'?)"),
+    ({"motr_port": "/dev/x"},
+     "unknown key hardware.motr_port (did you mean 'hardware.motor_port'?)"),
 ])
 def test_bad_hardware_values_are_one_line_errors(table: dict[str, object], message: str,
                                                  tmp_path: Path) -> None:

@@ -36,7 +36,7 @@ from rthm.rig.hardware import (
     hardware_from_dict,
     require_ports,
 )
-from rthm.transport.bus import settings_from_dict
+from rthm.transport.bus import ServiceSettings, settings_from_dict
 from rthm.transport.roles import REQUIRED, SERVICE_NAMES
 
 
@@ -292,6 +292,13 @@ def service_settings(dep: Deployment, overrides: dict[str, dict[str, Any]]
             for key in table:
                 if key in LAUNCHER_KEYS:
                     raise ConfigError(f"{source}: {name}.{key} is set by the launcher")
+            # each key named as it was written: NAME.key on the command line,
+            # settings.NAME.key in the file
+            where = name if source == "--service-set" else f"settings.{name}"
+            try:
+                section_from_dict(where, ServiceSettings, table)
+            except (ConfigError, TypeError) as exc:
+                raise ConfigError(f"{source}: {exc}") from None
     merged: dict[str, dict[str, Any]] = {}
     for name in dep.all_services():
         table = {**dep.settings.get("*", {}), **dep.settings.get(name, {}),

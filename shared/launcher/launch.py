@@ -274,7 +274,14 @@ class Launcher:
             return zenoh.open(zs.zenoh_config(access_control=policy))
         except Exception as exc:
             where = self.dep.hub if self.orchestrating else self.host.connect or self.dep.hub
-            raise ConfigError(f"cannot open Zenoh at {where}: {exc}") from None
+            text = str(exc)
+            if "Address already in use" in text:
+                raise ConfigError(f"another rthm launch or Zenoh router already listens on "
+                                  f"{where}: stop it first, or give this deployment another "
+                                  "port ([zenoh] hub)") from None
+            # the message without the places in zenoh's Rust source it was raised at
+            text = re.sub(r"\s+at \S+\.rs:\d+\.?", "", text)
+            raise ConfigError(f"cannot open Zenoh at {where}: {text}") from None
 
     def _on_liveliness(self, sample: Any) -> None:
         name = str(sample.key_expr).rsplit("/", 1)[-1]
@@ -682,6 +689,11 @@ def cmd_launch(args: Any) -> int:
                         lock_fd=lock.fileno())
     try:
         code = launcher.run(config.run.duration)
+    except ConfigError:  # before anything ran (no Zenoh session): no folder left behind
+        lock.close()
+        if created and [p.name for p in out.iterdir()] == [LOCK_FILE]:
+            shutil.rmtree(out, ignore_errors=True)
+        raise
     except Interrupted as exc:
         code = 128 + exc.signum
         print(f"rthm launch: interrupted ({exc}): the rig was made safe and every service of "
