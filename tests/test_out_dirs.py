@@ -92,3 +92,12 @@ def test_a_launch_into_a_finished_runs_folder_is_refused_before_anything_starts(
     assert _names(out) - {".launch.lock"} == before
     assert not (out / "services").exists() and not (out / "logs").exists()
     assert os.listdir(tmp_path) == ["out"]
+
+
+def test_a_folder_with_only_empty_folders_is_taken_and_they_are_kept(tmp_path: Path) -> None:
+    """A folder made ready for a run, its log/ a mount point of a disk of its own: empty
+    folders are no run, and nothing of them is removed."""
+    out = tmp_path / "out"
+    (out / "log").mkdir(parents=True)
+    assert main(["run", "fixed_sine", "--out", str(out), *SHORT]) == 0
+    assert (out / "log").is_dir() and (out / "kpis.json").is_file()

@@ -661,7 +661,7 @@ def cmd_launch(args: Any) -> int:
         sets.append(f"run.duration={args.duration}")
     name, config = resolve(args.case, sets)
     host = args.host or dep.orchestrator
-    from rthm.results.output import check_out_dir, fresh_dir
+    from rthm.results.output import check_out_dir, check_replaceable, fresh_dir
 
     out = Path(args.out) if args.out else fresh_dir(Path("runs") / f"launch_{name}")
     check_out_dir(out)
@@ -679,7 +679,8 @@ def cmd_launch(args: Any) -> int:
     out.mkdir(parents=True, exist_ok=True)
     lock = _claim(out)  # before anything in the folder is looked at: it may be a running test's
     try:
-        _clear_for_launch(out, replace=getattr(args, "replace", False))
+        # runs never mix (docs/operations.md); the lock is this launch's
+        check_replaceable(out, replace=getattr(args, "replace", False), keep=(LOCK_FILE,))
     except ConfigError:
         lock.close()
         if created:
@@ -757,28 +758,6 @@ def _claim(out: Path) -> Any:
     handle.write(f"{os.getpid()}\n")
     handle.flush()
     return handle
-
-
-def _clear_for_launch(out: Path, *, replace: bool) -> None:
-    """A launch's folder (held by this launch's lock) must hold no other run: refused unless
-    ``replace``, then emptied but for the lock (docs/outputs.md: runs never mix)."""
-    from rthm.results.output import holds_run
-
-    others = [p for p in out.iterdir() if p.name != LOCK_FILE]
-    if not others:
-        return
-    found = holds_run(out)
-    if not found:
-        raise ConfigError(f"--out {out} holds files that are not an rthm run: nothing in it was "
-                          "touched; give an empty or new folder")
-    if not replace:
-        raise ConfigError(f"--out {out} holds another run ({', '.join(found)}): give --replace "
-                          "to clear it first, or another --out")
-    for child in others:
-        if child.is_dir() and not child.is_symlink():
-            shutil.rmtree(child)
-        else:
-            child.unlink()
 
 
 def _report_incomplete(launcher: Launcher, out: Path, config: Config, name: str, code: int,

@@ -104,22 +104,45 @@ def check_out_dir(out: Path) -> None:
         raise ConfigError(f"--out {out} cannot be created: {parent} is not writable")
 
 
-#: What a folder that holds a run has (rthm run, sweep, launch): any one of these
+#: What a folder that holds a run has (rthm run, sweep, launch): any one of these (a folder
+#: among them only with something in it)
 RUN_FILES = ("config.toml", "kpis.json", "report.html", "timeseries.csv", "sweep.csv", "log",
              "logs")
+
+
+def vacant(path: Path) -> bool:
+    """A folder with nothing in it but empty folders (a mount point made ready for the log,
+    say)."""
+    return path.is_dir() and not path.is_symlink() and all(vacant(c) for c in path.iterdir())
 
 
 def holds_run(out: Path) -> list[str]:
     """The names in ``out`` that show it holds a run ([]: none, or no such folder)."""
     if not out.is_dir():
         return []
-    return [name for name in RUN_FILES if (out / name).exists()]
+    return [name for name in RUN_FILES
+            if (out / name).exists() and not vacant(out / name)]
+
+
+def clear_run(out: Path, keep: tuple[str, ...] = ()) -> None:
+    """Remove what ``out`` holds but the names in ``keep``; a mount point inside it is
+    emptied, never removed."""
+    for child in out.iterdir():
+        if child.name in keep:
+            continue
+        if child.is_dir() and not child.is_symlink():
+            if os.path.ismount(child):
+                clear_run(child)
+            else:
+                shutil.rmtree(child)
+        else:
+            child.unlink()
 
 
 def fresh_dir(base: Path) -> Path:
     """``base`` if it is missing or empty, else the first of ``base-2``, ``base-3``, … that is."""
     candidate, n = base, 1
-    while candidate.exists() and (not candidate.is_dir() or any(candidate.iterdir())):
+    while candidate.exists() and not vacant(candidate):
         n += 1
         candidate = base.with_name(f"{base.name}-{n}")
     return candidate
@@ -146,8 +169,25 @@ def claim_out_dir(out: Path | None, default: Path, *, replace: bool = False) -> 
         check_out_dir(out)
         return out
     check_out_dir(out)
-    if not out.is_dir() or not any(out.iterdir()):
-        return out
+    check_replaceable(out, replace=replace)
+    return out
+
+
+def check_replaceable(out: Path, *, replace: bool, keep: tuple[str, ...] = ()) -> None:
+    """``out`` (missing, or a folder) may take a new run: it holds nothing (empty folders
+    aside) but ``keep``; or it holds a run and ``replace`` is given, and is cleared of it here.
+
+    Raises
+    ------
+    ConfigError
+        When it holds another run and ``replace`` is not given, or holds files that are not
+        a run (``replace`` or not).
+    """
+    if not out.is_dir():
+        return
+    others = [c for c in out.iterdir() if c.name not in keep and not vacant(c)]
+    if not others:
+        return
     found = holds_run(out)
     if not found:
         raise ConfigError(f"--out {out} holds files that are not an rthm run: nothing in it was "
@@ -155,12 +195,7 @@ def claim_out_dir(out: Path | None, default: Path, *, replace: bool = False) -> 
     if not replace:
         raise ConfigError(f"--out {out} holds another run ({', '.join(found)}): give --replace "
                           "to clear it first, or another --out")
-    for child in out.iterdir():
-        if child.is_dir() and not child.is_symlink():
-            shutil.rmtree(child)
-        else:
-            child.unlink()
-    return out
+    clear_run(out, keep)
 
 
 def write_run(result: RunResult, out: Path, *, report: bool = True) -> Path | None:
