@@ -7,6 +7,7 @@ import contextlib
 import json
 import os
 import sys
+import time
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -20,12 +21,25 @@ def _interactive() -> bool:
 
 
 @contextlib.contextmanager
-def progress_bar(desc: str, *, enabled: bool | None = None) -> Iterator[Callable[[float], None]]:
-    """A progress bar on a terminal; silent in CI and when output is not a terminal."""
-    if enabled is None:
-        enabled = _interactive()
-    if not enabled:
+def progress_bar(desc: str, *, enabled: bool | None = None,
+                 every: float = 5.0) -> Iterator[Callable[[float], None]]:
+    """A progress bar on a terminal; elsewhere (a CI log, a pipe) a plain line every
+    ``every`` seconds of wall time; nothing with ``enabled = False``."""
+    if enabled is False:
         yield lambda fraction: None
+        return
+    if enabled is None and not _interactive():
+        start = time.monotonic()
+        said = [start]
+
+        def line(fraction: float) -> None:
+            now = time.monotonic()
+            if now - said[0] >= every and fraction < 1.0:
+                said[0] = now
+                print(f"{desc}: {100 * fraction:.0f} % ({now - start:.0f} s)", file=sys.stderr,
+                      flush=True)
+
+        yield line
         return
     from tqdm import tqdm
 

@@ -251,15 +251,25 @@ def test_analyze_prints_the_closed_forms(capsys: pytest.CaptureFixture[str]) -> 
     assert summary["coupled_frequencies"][0] == pytest.approx(0.0995, abs=1e-3)
 
 
-def test_progress_bar_is_silent_in_ci(
+def test_in_ci_progress_is_plain_lines_not_a_bar(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
+    """A CI log (or a pipe) gets a line every few seconds, no bar's carriage returns; none
+    at the end (the summary follows) and none when disabled."""
     monkeypatch.setenv("CI", "true")
-    with progress_bar("run") as update:
+    with progress_bar("run x", every=0.0) as update:
+        update(0.25)
         update(0.5)
         update(1.0)
     captured = capsys.readouterr()
-    assert captured.err == "" and captured.out == ""
+    assert captured.out == "" and "\r" not in captured.err
+    assert [line.split(" (")[0] for line in captured.err.splitlines()] == ["run x: 25 %",
+                                                                          "run x: 50 %"]
+    with progress_bar("run", every=3600.0) as update:
+        update(0.5)
+    with progress_bar("run", enabled=False, every=0.0) as update:
+        update(0.5)
+    assert capsys.readouterr().err == ""
 
 
 def test_the_example_case_file_runs(tmp_path: Path) -> None:

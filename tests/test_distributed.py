@@ -135,6 +135,11 @@ def test_case_one_runs_distributed_and_reports(case_one: dict[str, object]) -> N
     k = json.loads((out / "kpis.json").read_text())
     assert k["samples"]["logged"] >= 0.98 * k["samples"]["expected"]
     assert k["all_finite"] is True
+    # piped, the launcher still says what it does: the start-up, then a line every 10 s
+    err = str(case_one["stderr"])
+    assert "waiting for 6 services on local" in err and "every service is up after" in err
+    assert "rthm launch: t 10 / 30 s, running, loop latency" in err, err
+    assert "\r" not in err  # no terminal status line in a pipe
     # every service was its own process and wrote its own log
     logs = {p.stem for p in (out / "logs").glob("*.log")}
     assert logs == {"rig", "sensing", "estimation", "substructure", "actuation", "logger"}

@@ -174,3 +174,6 @@ def test_two_hosts_in_network_namespaces_through_the_delay_proxy(
     connections, up, down = map(int, counts.groups())
     assert connections >= 2 and up > 0 and down > 0  # the substructure and its launcher
     assert (out_model / "logs" / "substructure.log").is_file()
+    # the model host's launcher says what it does and why it ends
+    assert "host model runs substructure" in model_err and "following it" in model_err
+    assert "the orchestrator stopped the test" in model_err, model_err

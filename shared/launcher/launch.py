@@ -55,6 +55,8 @@ from rthm.transport.roles import SAFETY_ORDER
 from rthm.transport.security import access_policy, check_folder
 
 CONFIG_WAIT = 5.0  # s a service may take to answer its configuration query, token seen
+PLAIN_EVERY = 10.0  # s between the plain status lines when standard error is not a terminal
+WAIT_EVERY = 3.0  # s between the start-up lines while services are still missing
 CAUSE_WAIT = 2.0  # s the launcher waits, after the actuation went safe, for a dying service
 PREROLL = 3.0
 """s from the epoch's choice (every service up) to rig time 0 on the virtual rig: the services
@@ -198,6 +200,7 @@ class Launcher:
         self._lock = threading.Lock()
         self.stopped = threading.Event()
         self.latest: dict[str, dict[str, Any]] = {}
+        self._plain_at = -math.inf  # rig time of the last plain status line
         self.control_seq = 0
         # the run's id: the services of this host refuse an arm or start of another run
         self.run_id = f"{int(time.time())}-{os.getpid()}"
@@ -342,7 +345,23 @@ class Launcher:
         return f"actuation went to its safe state at t = {cmd['t']:.2f} s ({reason})"
 
     def _print_status(self, t: float, duration: float) -> None:
+        """The status line on a terminal; a plain line every PLAIN_EVERY seconds elsewhere (a
+        CI log, ``make demo 2>&1 | cat``)."""
         if not self.status_line:
+            if t - self._plain_at < PLAIN_EVERY:
+                return
+            self._plain_at = t
+            lat = self.latest.get("latency", {})
+            cmd = self.latest.get("motor_cmd", {})
+            act = self.latest.get("actuator", {})
+            def value(v: Any, scale: float, unit: str, digits: int) -> str:
+                v = float(v) if isinstance(v, int | float) else math.nan
+                return f"{scale * v:.{digits}f} {unit}" if math.isfinite(v) else "-"
+
+            print(f"rthm launch: t {t:.0f} / {duration:g} s, {cmd.get('state', 'no command yet')}"
+                  f", loop latency {value(lat.get('latency'), 1e3, 'ms', 1)}, actuator "
+                  f"{value(act.get('delay'), 1e3, 'ms', 1)}, force reference "
+                  f"{value(cmd.get('force_ref'), 1.0, 'N', 2)}", file=sys.stderr, flush=True)
             return
         lat = self.latest.get("latency", {})
         cmd = self.latest.get("motor_cmd", {})
@@ -477,6 +496,12 @@ class Launcher:
 
     def _wait_alive(self, deadline: float) -> str | None:
         wanted = set(self.dep.all_services())
+        where = {name: h for h, spec in self.dep.hosts.items() for s in spec.services
+                 for name in s.split("+")}
+        told: tuple[frozenset[str], float] = (frozenset(wanted), time.monotonic())
+        print(f"rthm launch: started {len(self.procs)} process(es) on host {self.host.name}; "
+              f"waiting for {len(wanted)} services on {', '.join(self.dep.hosts)} (up to "
+              f"{self.startup:g} s)", file=sys.stderr, flush=True)
         while time.monotonic() < deadline:
             dead = self._dead()
             if dead:
@@ -485,6 +510,13 @@ class Launcher:
                 missing = wanted - self.alive
             if not missing:
                 return None
+            now = time.monotonic()
+            if (now - told[1] >= WAIT_EVERY and frozenset(missing) != told[0]) or \
+                    now - told[1] >= 3 * WAIT_EVERY:
+                told = (frozenset(missing), now)
+                names = ", ".join(f"{m} (host {where.get(m, '?')})" for m in sorted(missing))
+                print(f"rthm launch: waiting for services: {len(wanted) - len(missing)}/"
+                      f"{len(wanted)} alive, missing {names}", file=sys.stderr, flush=True)
             time.sleep(0.05)
         with self._lock:
             never = sorted(wanted - self.alive)
@@ -630,6 +662,10 @@ class Launcher:
         return None
 
     def _follow(self) -> int:
+        mine = ", ".join(self.host.services)
+        print(f"rthm launch: host {self.host.name} runs {mine}; the test is the orchestrator's "
+              f"(host {self.dep.orchestrator}): following it until it stops", file=sys.stderr,
+              flush=True)
         while not self.stopped.is_set():
             if self.orchestrator_gone.is_set():
                 print(f"rthm launch: the orchestrating launcher (host {self.dep.orchestrator}) "
@@ -640,6 +676,8 @@ class Launcher:
                 print(f"rthm launch: {problem}", file=sys.stderr)
                 return 1
             time.sleep(0.1)
+        print(f"rthm launch: the orchestrator stopped the test: stopping host {self.host.name}'s "
+              "services", file=sys.stderr, flush=True)
         time.sleep(0.5)
         return 0
 
