@@ -155,6 +155,8 @@ def _located(path: Path, message: str, overridden: set[str]) -> str:
     section = key = None
     if m := _SECTION_ERROR.match(message):
         section = m.group(1)
+        if any(k.split(".", 1)[0] == section for k in overridden):
+            return message  # the command line's section
     elif m := _KEY_ERROR.match(message):
         section, key = m.groups()
         if f"{section}.{key}" in overridden:

@@ -82,12 +82,18 @@ def cmd_run(args: argparse.Namespace) -> int:
         if event.t >= config.run.duration:
             raise ConfigError(f"--event {event.kind}@{event.t:g}: after the end of the run "
                               f"(run.duration = {config.run.duration:g} s)")
-    out = claim_out_dir(Path(args.out) if args.out else None,
-                        Path("runs") / _run_name(args.case, name),
-                        replace=getattr(args, "replace", False))
-    with progress_bar(f"run {name}") as update:
-        result = mil.run(config, case=name, progress=update, events=args.event)
-    report = write_run(result, out, report=not args.no_report)
+    claim = claim_out_dir(Path(args.out) if args.out else None,
+                          Path("runs") / _run_name(args.case, name),
+                          replace=getattr(args, "replace", False))
+    out = claim.path
+    try:
+        with progress_bar(f"run {name}") as update:
+            result = mil.run(config, case=name, progress=update, events=args.event)
+        report = write_run(result, out, report=not args.no_report)
+    except BaseException:  # an interrupt too: the run it was to replace comes back
+        claim.abandon()
+        raise
+    claim.commit()
     print(f"case {name} ({config.run.mode}, {config.run.duration:g} s) -> {out}")
     ended = result.kpis.get("ended")
     if ended:
@@ -109,23 +115,30 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     grid = sweep.parse_grids(args.grid)
     metric = args.metric or sweep.DEFAULT_METRIC[config.run.mode]
     metrics = list(dict.fromkeys([metric, *args.also]))
-    out = claim_out_dir(Path(args.out) if args.out else None,
-                        Path("runs") / f"sweep_{_run_name(args.case, name)}",
-                        replace=getattr(args, "replace", False))
+    claim = claim_out_dir(Path(args.out) if args.out else None,
+                          Path("runs") / f"sweep_{_run_name(args.case, name)}",
+                          replace=getattr(args, "replace", False))
+    out = claim.path
     n = 1
     for _, values in grid:
         n *= len(values)
-    with progress_bar(f"sweep {name} ({n} runs)") as update:
-        rows = sweep.run_grid(config, grid, case=name, jobs=args.jobs, metrics=metrics,
-                              progress=update)
-    csv_path, md_path = sweep.write_tables(rows, metrics, out)
+    try:
+        with progress_bar(f"sweep {name} ({n} runs)") as update:
+            rows = sweep.run_grid(config, grid, case=name, jobs=args.jobs, metrics=metrics,
+                                  progress=update)
+        csv_path, md_path = sweep.write_tables(rows, metrics, out)
+        pivot = sweep.pivot_markdown(rows, metric)
+        if pivot:
+            (out / "pivot.md").write_text(pivot)
+        heat = sweep.write_heatmap(rows, metric, out)
+    except BaseException:  # the sweep it was to replace comes back
+        claim.abandon()
+        raise
+    claim.commit()
     print(md_path.read_text(), end="")
-    pivot = sweep.pivot_markdown(rows, metric)
     if pivot:
-        (out / "pivot.md").write_text(pivot)
         print()
         print(pivot, end="")
-    heat = sweep.write_heatmap(rows, metric, out)
     print(f"table: {csv_path} {md_path}" + (f"\nheat map: {heat}" if heat else ""))
     return 0
 

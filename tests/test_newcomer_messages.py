@@ -43,6 +43,9 @@ def test_a_bad_key_in_a_case_file_is_named_with_its_file_and_line(
     # the same mistake on the command line is the command line's, not the file's
     err = _error(capsys, ["run", str(case), "--set", "run.duration=-5"])
     assert err == "rthm: error: run.duration must be > 0 s (got -5.0)"
+    case.write_text("[run]\nduration = 20\n")
+    err = _error(capsys, ["run", str(case), "--set", "lop.period=0.02"])
+    assert err.startswith("rthm: error: unknown section [lop]")
 
 
 def test_keys_are_named_with_the_prefix_that_was_typed(

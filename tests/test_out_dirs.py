@@ -31,17 +31,89 @@ def test_a_folder_that_holds_a_run_is_refused_and_left_as_it_was(
     assert {p.name: p.stat().st_mtime_ns for p in out.iterdir()} == before
 
 
-def test_replace_clears_the_old_run_first(tmp_path: Path) -> None:
-    """Everything of the old run goes, also what the new one would not overwrite: a report
-    (the new run writes none) and a file someone put in the folder."""
+def test_replace_clears_the_old_run_first(tmp_path: Path,
+                                          capsys: pytest.CaptureFixture[str]) -> None:
+    """Everything rthm wrote of the old run goes, also what the new one would not overwrite
+    (a report: the new run writes none). A file rthm did not write stops it: nothing is
+    touched until it is moved out."""
     out = tmp_path / "out"
     assert main(["run", "hybrid_case1", "--out", str(out), "--set", "run.duration=2"]) == 0
     assert (out / "report.html").exists()
     (out / "notes.txt").write_text("the operator's note, inside the run folder\n")
+    before = _names(out)
+    capsys.readouterr()
+    assert main(["run", "fixed_sine", "--out", str(out), "--replace", *SHORT]) == 2
+    assert "files rthm did not write (notes.txt)" in capsys.readouterr().err
+    assert _names(out) == before
+    (out / "notes.txt").unlink()
     assert main(["run", "fixed_sine", "--out", str(out), "--replace", *SHORT]) == 0
-    assert not (out / "report.html").exists() and not (out / "notes.txt").exists()
+    assert not (out / "report.html").exists()
     assert "x_N" not in (out / "timeseries.csv").read_text().splitlines()[0]
-    assert 'mode = "force_tracking"' in (out / "config.toml").read_text()
+    assert not any(p.name.startswith(".rthm-replaced") for p in out.iterdir())
+
+
+def test_a_replacing_run_that_fails_puts_the_old_run_back(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """An interrupt (Ctrl-C) during the new run: the old run is back, byte for byte."""
+    from rthm.runtime import mil
+
+    out = tmp_path / "out"
+    assert main(["run", "hybrid_case1", "--out", str(out), *SHORT]) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+
+    def interrupted(*args: object, **kwargs: object) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(mil, "run", interrupted)
+    assert main(["run", "fixed_sine", "--out", str(out), "--replace", *SHORT]) != 0
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
+    assert {p.name for p in out.iterdir()} == set(before)
+
+
+@pytest.mark.parametrize("where", ["cwd", "git"])
+def test_replace_never_empties_the_current_folder_or_a_repository(
+        where: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "out"
+    assert main(["run", "fixed_sine", "--out", str(out), *SHORT]) == 0
+    if where == "git":
+        (out / ".git").mkdir()
+        (out / ".git" / "HEAD").write_text("ref: refs/heads/main\n")
+    else:
+        monkeypatch.chdir(out)
+    before = _names(out)
+    capsys.readouterr()
+    target = str(out) if where == "git" else "."
+    assert main(["run", "fixed_sine", "--out", target, "--replace", *SHORT]) == 2
+    err = capsys.readouterr().err
+    assert "not replaced" in err and ("current folder" in err or "git repository" in err)
+    assert _names(out) == before
+
+
+def test_a_folder_that_merely_has_a_logs_folder_is_no_run(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Another project's folder (its own config.toml, a logs/ with files): not a run, so
+    --replace refuses it and nothing goes."""
+    out = tmp_path / "site"
+    (out / "logs").mkdir(parents=True)
+    (out / "logs" / "build.log").write_text("built\n")
+    (out / "config.toml").write_text('baseURL = "https://example.org/"\n')
+    assert main(["run", "fixed_sine", "--out", str(out), "--replace", *SHORT]) == 2
+    assert "not an rthm run" in capsys.readouterr().err
+    assert _names(out) == {"logs", "config.toml"}
+
+
+def test_two_runs_that_start_together_take_two_folders(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from rthm.results.output import claim_out_dir
+
+    monkeypatch.chdir(tmp_path)
+    first = claim_out_dir(None, Path("runs") / "case")
+    second = claim_out_dir(None, Path("runs") / "case")  # before the first has written
+    assert (first.path.name, second.path.name) == ("case", "case-2")
+    first.abandon()
+    second.abandon()
+    assert not (tmp_path / "runs" / "case").exists()
 
 
 def test_a_folder_of_other_files_is_never_touched(tmp_path: Path,
@@ -89,7 +161,7 @@ def test_a_launch_into_a_finished_runs_folder_is_refused_before_anything_starts(
     assert code == 2
     err = capsys.readouterr().err
     assert "holds another run" in err and "--replace" in err
-    assert _names(out) - {".launch.lock"} == before
+    assert _names(out) == before  # not even the lock is left
     assert not (out / "services").exists() and not (out / "logs").exists()
     assert os.listdir(tmp_path) == ["out"]
 

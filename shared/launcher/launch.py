@@ -18,7 +18,6 @@ import dataclasses
 import math
 import os
 import re
-import shutil
 import signal
 import subprocess
 import sys
@@ -699,10 +698,11 @@ def cmd_launch(args: Any) -> int:
         sets.append(f"run.duration={args.duration}")
     name, config = resolve(args.case, sets)
     host = args.host or dep.orchestrator
-    from rthm.results.output import check_out_dir, check_replaceable, fresh_dir
+    from rthm.results.output import check_out_dir, claim_out_dir
 
-    out = Path(args.out) if args.out else fresh_dir(Path("runs") / f"launch_{name}")
-    check_out_dir(out)
+    target = Path(args.out) if args.out else None
+    if target is not None:
+        check_out_dir(target)
     extra: dict[str, Any] = {}
     for text in args.service_set:
         key, _, raw = text.partition("=")
@@ -713,30 +713,39 @@ def cmd_launch(args: Any) -> int:
     extra = service_settings(dep, extra)  # before anything is written or moved
     if host in dep.hosts and "rig" in dep.hosts[host].services:
         check_ports(dep.hardware)
-    created = not out.exists()
-    out.mkdir(parents=True, exist_ok=True)
-    lock = _claim(out)  # before anything in the folder is looked at: it may be a running test's
-    try:
-        # runs never mix (docs/operations.md); the lock is this launch's
-        check_replaceable(out, replace=getattr(args, "replace", False), keep=(LOCK_FILE,))
-    except ConfigError:
-        lock.close()
-        if created:
-            shutil.rmtree(out, ignore_errors=True)
-        raise
-    launcher = Launcher(dep, host, config, out, startup=args.startup, service_settings=extra,
-                        lock_fd=lock.fileno())
+    # the host and its identities are checked here, before any folder is touched
+    launcher = Launcher(dep, host, config, target or Path("runs"), startup=args.startup,
+                        service_settings=extra)
+    replace = getattr(args, "replace", False)
+    if target is not None and target.is_dir():
+        had_lock = (target / LOCK_FILE).exists()
+        lock = _claim(target)  # before anything in it is looked at: it may be a running test's
+        try:
+            claim = claim_out_dir(target, target, replace=replace, keep=(LOCK_FILE,))
+        except ConfigError:
+            lock.close()
+            if not had_lock:
+                (target / LOCK_FILE).unlink(missing_ok=True)
+            raise
+    else:
+        claim = claim_out_dir(target, Path("runs") / f"launch_{name}", replace=replace)
+        lock = _claim(claim.path)
+    out = launcher.out = claim.path
+    launcher.lock_fd = lock.fileno()
     try:
         code = launcher.run(config.run.duration)
-    except ConfigError:  # before anything ran (no Zenoh session): no folder left behind
+    except ConfigError:  # before anything ran (no Zenoh session): the folder as it was
         lock.close()
-        if created and [p.name for p in out.iterdir()] == [LOCK_FILE]:
-            shutil.rmtree(out, ignore_errors=True)
+        claim.abandon()
         raise
     except Interrupted as exc:
         code = 128 + exc.signum
         print(f"rthm launch: interrupted ({exc}): the rig was made safe and every service of "
               "this host stopped", file=sys.stderr)
+    if launcher.orchestrating and code != 0 and launcher.problem is None:
+        claim.abandon(keep=(LOCK_FILE,))  # the test never began: the run it was to replace back
+    else:
+        claim.commit()
     if not launcher.orchestrating:
         lock.close()
         return code

@@ -13,6 +13,7 @@ Layout of ``OUT/``::
 
 from __future__ import annotations
 
+import fnmatch
 import json
 import math
 import os
@@ -104,10 +105,13 @@ def check_out_dir(out: Path) -> None:
         raise ConfigError(f"--out {out} cannot be created: {parent} is not writable")
 
 
-#: What a folder that holds a run has (rthm run, sweep, launch): any one of these (a folder
-#: among them only with something in it)
-RUN_FILES = ("config.toml", "kpis.json", "report.html", "timeseries.csv", "sweep.csv", "log",
-             "logs")
+#: The file rthm writes into every folder it claims for a run (rthm run, sweep, launch)
+MARK = ".rthm-run"
+#: What rthm writes into a run's folder: what ``--replace`` may remove, and nothing else
+OWN = ("config.toml", "timeseries.csv", "baseline.csv", "signals.json", "timeseries.mat",
+       "kpis.json", "report.html", "*.png", "sweep.csv", "sweep.md", "pivot.md", "log", "logs",
+       "services", ".launch.lock", MARK)
+_LEGACY = "# resolved configuration of case"  # config.toml's first line, before MARK
 
 
 def vacant(path: Path) -> bool:
@@ -116,86 +120,163 @@ def vacant(path: Path) -> bool:
     return path.is_dir() and not path.is_symlink() and all(vacant(c) for c in path.iterdir())
 
 
-def holds_run(out: Path) -> list[str]:
-    """The names in ``out`` that show it holds a run ([]: none, or no such folder)."""
-    if not out.is_dir():
-        return []
-    return [name for name in RUN_FILES
-            if (out / name).exists() and not vacant(out / name)]
+def is_run(out: Path) -> bool:
+    """``out`` is a folder rthm wrote a run into: its mark, or (a run of an older rthm) its
+    ``config.toml`` with rthm's first line."""
+    if (out / MARK).is_file():
+        return True
+    try:
+        with (out / "config.toml").open(encoding="utf-8") as fh:
+            return fh.readline().startswith(_LEGACY)
+    except (OSError, UnicodeDecodeError):
+        return False
 
 
-def clear_run(out: Path, keep: tuple[str, ...] = ()) -> None:
-    """Remove what ``out`` holds but the names in ``keep``; a mount point inside it is
-    emptied, never removed."""
-    for child in out.iterdir():
-        if child.name in keep:
-            continue
-        if child.is_dir() and not child.is_symlink():
-            if os.path.ismount(child):
-                clear_run(child)
-            else:
-                shutil.rmtree(child)
-        else:
-            child.unlink()
+def _own(name: str) -> bool:
+    return any(fnmatch.fnmatchcase(name, pattern) for pattern in OWN)
 
 
-def fresh_dir(base: Path) -> Path:
-    """``base`` if it is missing or empty, else the first of ``base-2``, ``base-3``, … that is."""
-    candidate, n = base, 1
-    while candidate.exists() and not vacant(candidate):
-        n += 1
-        candidate = base.with_name(f"{base.name}-{n}")
-    return candidate
+def foreign(out: Path) -> list[str]:
+    """The names in ``out`` that rthm does not write (empty folders aside)."""
+    return sorted(c.name for c in out.iterdir() if not _own(c.name) and not vacant(c))
 
 
-def claim_out_dir(out: Path | None, default: Path, *, replace: bool = False) -> Path:
-    """The folder a run is to write into, checked before the run starts; nothing is created.
+def _unsafe(out: Path) -> str | None:
+    """Why ``out`` may never be emptied, whatever it holds."""
+    here = out.resolve()
+    cwd = Path.cwd().resolve()
+    if here == cwd or here in cwd.parents:
+        return "it is the current folder or one above it"
+    if here == Path.home().resolve() or here == Path(here.anchor):
+        return "it is a home or root folder"
+    if (out / ".git").exists():
+        return "it holds a git repository"
+    return None
 
-    - No ``--out`` (``out`` None): ``default``, or a fresh name beside it
-      (:func:`fresh_dir`) when that already holds something: runs never mix.
-    - ``--out`` that is missing or empty: it.
-    - ``--out`` that holds another run: refused, unless ``replace``; then its contents are
-      removed first, so that no file of the old run (a figure the new one does not draw, a
-      baseline it has not) is left beside the new one.
-    - ``--out`` that holds other files, not a run: refused, ``replace`` or not.
+
+class Claim:
+    """A run's folder, taken before the run starts (:func:`claim_out_dir`): on success
+    :meth:`commit` removes the run it replaced; on any failure :meth:`abandon` puts that run
+    back and removes a folder it created."""
+
+    def __init__(self, path: Path, *, created: bool, aside: Path | None,
+                 parents: tuple[Path, ...] = ()) -> None:
+        self.path, self.created, self.aside = path, created, aside
+        self.parents = parents  # folders above it that the claim created, nearest first
+
+    def commit(self) -> None:
+        if self.aside is not None and self.aside.exists():
+            shutil.rmtree(self.aside)
+        self.aside = None
+
+    def abandon(self, keep: tuple[str, ...] = ()) -> None:
+        """Undo the claim: the new run's files go (but ``keep``), the replaced run comes back."""
+        out = self.path
+        if out.is_dir():
+            for child in out.iterdir():
+                if child == self.aside or child.name in keep or not _own(child.name):
+                    continue
+                if child.is_dir() and not child.is_symlink():
+                    shutil.rmtree(child, ignore_errors=True)
+                else:
+                    child.unlink(missing_ok=True)
+        if self.aside is not None and self.aside.is_dir():
+            for child in self.aside.iterdir():
+                child.rename(out / child.name)
+            self.aside.rmdir()
+            self.aside = None
+        if self.created and out.is_dir() and all(c.name in keep for c in out.iterdir()):
+            shutil.rmtree(out, ignore_errors=True)
+            for parent in self.parents:
+                try:
+                    parent.rmdir()  # only while empty
+                except OSError:
+                    break
+
+
+def _missing_parents(path: Path) -> tuple[Path, ...]:
+    """The folders above ``path`` that do not exist yet, nearest first."""
+    missing = []
+    for parent in path.parents:
+        if parent.exists():
+            break
+        missing.append(parent)
+    return tuple(missing)
+
+
+def _mark(out: Path) -> None:
+    (out / MARK).write_text("a folder rthm writes its runs into: --replace may clear what rthm "
+                            "wrote here, and only that\n")
+
+
+def claim_out_dir(out: Path | None, default: Path, *, replace: bool = False,
+                  keep: tuple[str, ...] = ()) -> Claim:
+    """The folder a run is to write into, taken (created and marked) before the run starts.
+
+    - No ``--out`` (``out`` None): ``default``, or the first of ``default-2``, ``-3``, … that
+      is free; taken with ``mkdir``, so two runs that start together never share one.
+    - ``--out`` missing or empty (empty folders aside): it.
+    - ``--out`` that holds another rthm run: refused, unless ``replace``; then that run's
+      files are moved aside, and removed only once the new run is written
+      (:meth:`Claim.commit`), put back if it fails (:meth:`Claim.abandon`). Refused with
+      ``replace`` too when the folder holds files rthm did not write, or is the current
+      folder, one above it, a home or root folder, or a git repository.
+    - ``--out`` that holds other files, not a run: refused.
+
+    ``keep``: names in the folder that belong to this run already (a launch's lock).
 
     Raises
     ------
     ConfigError
-        One line naming the folder and what to do.
+        One line naming the folder and what to do; nothing is touched.
     """
     if out is None:
-        out = fresh_dir(default)
-        check_out_dir(out)
-        return out
+        candidate, n = default, 1
+        parents = _missing_parents(default)
+        while True:
+            check_out_dir(candidate)
+            candidate.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                candidate.mkdir()
+                claim = Claim(candidate, created=True, aside=None, parents=parents)
+                break
+            except FileExistsError:
+                if vacant(candidate):
+                    claim = Claim(candidate, created=False, aside=None)
+                    break
+            n += 1
+            candidate = default.with_name(f"{default.name}-{n}")
+        _mark(candidate)
+        return claim
     check_out_dir(out)
-    check_replaceable(out, replace=replace)
-    return out
-
-
-def check_replaceable(out: Path, *, replace: bool, keep: tuple[str, ...] = ()) -> None:
-    """``out`` (missing, or a folder) may take a new run: it holds nothing (empty folders
-    aside) but ``keep``; or it holds a run and ``replace`` is given, and is cleared of it here.
-
-    Raises
-    ------
-    ConfigError
-        When it holds another run and ``replace`` is not given, or holds files that are not
-        a run (``replace`` or not).
-    """
-    if not out.is_dir():
-        return
+    if not os.path.lexists(out):
+        parents = _missing_parents(out)
+        out.mkdir(parents=True)
+        _mark(out)
+        return Claim(out, created=True, aside=None, parents=parents)
     others = [c for c in out.iterdir() if c.name not in keep and not vacant(c)]
     if not others:
-        return
-    found = holds_run(out)
-    if not found:
+        _mark(out)
+        return Claim(out, created=False, aside=None)
+    if not is_run(out):
         raise ConfigError(f"--out {out} holds files that are not an rthm run: nothing in it was "
                           "touched; give an empty or new folder")
     if not replace:
-        raise ConfigError(f"--out {out} holds another run ({', '.join(found)}): give --replace "
-                          "to clear it first, or another --out")
-    clear_run(out, keep)
+        raise ConfigError(f"--out {out} holds another run: give --replace to clear it first, "
+                          "or another --out")
+    why = _unsafe(out)
+    alien = foreign(out)
+    if why is None and alien:
+        why = (f"it holds files rthm did not write ({', '.join(alien[:5])}"
+               f"{', …' if len(alien) > 5 else ''}): move them out first")
+    if why is not None:
+        raise ConfigError(f"--out {out}: not replaced, {why}; nothing in it was touched")
+    aside = out / f".rthm-replaced-{os.getpid()}"
+    aside.mkdir()
+    for child in others:
+        child.rename(aside / child.name)
+    _mark(out)
+    return Claim(out, created=False, aside=aside)
 
 
 def write_run(result: RunResult, out: Path, *, report: bool = True) -> Path | None:

@@ -172,7 +172,8 @@ _LOSS_FIELDS = ("frames_missed", "counter_jumps", "counter_resets", "crc_errors"
 def measure_sensors(
     frontend: SensorFrontEnd, drive: FaulhaberMCBL, config: Config, *, duration: float,
 ) -> SensorReport:
-    """Read every sensor every :data:`READ_PERIOD` for ``duration`` s, to absolute deadlines."""
+    """Read every sensor every :data:`READ_PERIOD` for ``duration`` s, to absolute deadlines;
+    a frame read again before a new one came counts once."""
     cal = calibration_of(config.rig)
     before = frontend.stats
     counts, echoes, volts, positions = [], [], [], []
@@ -180,14 +181,17 @@ def measure_sensors(
     start = time.monotonic()
     deadline = start
     k = 0
+    last: int | None = None
     while True:
         now = time.monotonic()
         if now - start >= duration:
             break
         frame = frontend.read(now - start)
-        counts.append(frame.encoder_count)
-        echoes.append(frame.us_echo)
-        volts.append(frame.bridge_voltage)
+        if frame.counter != last:  # a frame read twice (none came between) is one sample
+            last = frame.counter
+            counts.append(frame.encoder_count)
+            echoes.append(frame.us_echo)
+            volts.append(frame.bridge_voltage)
         if k % POS_EVERY == 0:
             positions.append(drive.position())
             round_trip = max(round_trip, drive.round_trip)
