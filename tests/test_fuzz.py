@@ -322,3 +322,28 @@ def test_the_log_reader_of_a_run_result_takes_a_damaged_log_or_names_it(tmp_path
             refused += 1
     print(f"80 damaged logs: {read} read (recovered up to their damage), {refused} refused")
     assert read and refused
+
+
+def test_a_message_dated_beyond_any_int64_is_counted_damaged_not_a_crash(tmp_path: Path) -> None:
+    """A flipped bit in a message's log time (as the 200-file fuzz once produced: a uint64
+    past 2^63): the message is left out and counted; the others are read."""
+    import msgpack
+    from mcap.writer import Writer
+
+    from rthm.logs.tools import read_log
+
+    path = tmp_path / "odd.mcap"
+    with path.open("wb") as fh:
+        w = Writer(fh)
+        w.start()
+        schema = w.register_schema(name="x", encoding="", data=b"")
+        channel = w.register_channel(topic="rthm/lab/state", message_encoding="msgpack",
+                                     schema_id=schema)
+        for k, log_time in enumerate([1_000, 2**64 - 1, 3_000]):
+            w.add_message(channel_id=channel, log_time=log_time, publish_time=k, sequence=k,
+                          data=msgpack.packb({"seq": k, "t": 0.02 * k}))
+        w.finish()
+    stream = read_log(path)["rthm/lab/state"]
+    assert list(stream.log_time) == [1_000, 3_000]
+    assert stream.undecodable == 1
+    assert list(stream.fields["seq"]) == [0, 2]

@@ -360,8 +360,13 @@ class _Accumulator:
         self.publish_time: list[int] = []
         self.sequence: list[int] = []
         self.payloads: list[dict[str, Any] | None] = []
+        self.bad_headers = 0  # messages whose times no int64 holds: damaged, left out
 
     def add(self, message: Message) -> None:
+        if not all(0 <= v < 2**63 for v in (message.log_time, message.publish_time,
+                                            message.sequence)):
+            self.bad_headers += 1
+            return
         self.log_time.append(message.log_time)
         self.publish_time.append(message.publish_time)
         self.sequence.append(message.sequence)
@@ -382,7 +387,7 @@ class _Accumulator:
             publish_time=np.array(self.publish_time, dtype=np.int64),
             sequence=np.array(self.sequence, dtype=np.int64),
             fields=fields,
-            undecodable=sum(p is None for p in self.payloads),
+            undecodable=sum(p is None for p in self.payloads) + self.bad_headers,
         )
 
 
