@@ -173,3 +173,30 @@ def test_a_folder_with_only_empty_folders_is_taken_and_they_are_kept(tmp_path: P
     (out / "log").mkdir(parents=True)
     assert main(["run", "fixed_sine", "--out", str(out), *SHORT]) == 0
     assert (out / "log").is_dir() and (out / "kpis.json").is_file()
+
+
+@pytest.mark.zenoh
+def test_a_replacing_launch_that_never_begins_puts_the_old_run_back(tmp_path: Path) -> None:
+    """--replace, then the services do not come up in time: the old run is back as it was,
+    and the launch's service logs (why) are beside it, not in it."""
+    import socket
+    import subprocess
+    import sys
+
+    out = tmp_path / "out"
+    assert main(["run", "hybrid_case1", "--out", str(out), *SHORT]) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    dep = tmp_path / "local.toml"
+    dep.write_text((ROOT / "deploy" / "local.toml").read_text()
+                   .replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{port}"))
+    done = subprocess.run([sys.executable, "-m", "rthm.cli", "launch", str(dep), "--case",
+                           "hybrid_case1", "--duration", "5", "--startup", "0.1", "--out",
+                           str(out), "--replace"], capture_output=True, text=True, timeout=120)
+    assert done.returncode != 0
+    assert "the test never began" in done.stderr, done.stderr
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
+    beside = tmp_path / "out-failed-start"
+    assert (beside / "logs").is_dir() and any((beside / "logs").glob("*.log"))

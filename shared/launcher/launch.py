@@ -698,7 +698,7 @@ def cmd_launch(args: Any) -> int:
         sets.append(f"run.duration={args.duration}")
     name, config = resolve(args.case, sets)
     host = args.host or dep.orchestrator
-    from rthm.results.output import check_out_dir, claim_out_dir
+    from rthm.results.output import MARK, check_out_dir, claim_out_dir
 
     target = Path(args.out) if args.out else None
     if target is not None:
@@ -717,8 +717,8 @@ def cmd_launch(args: Any) -> int:
     launcher = Launcher(dep, host, config, target or Path("runs"), startup=args.startup,
                         service_settings=extra)
     replace = getattr(args, "replace", False)
+    had_lock = target is not None and (target / LOCK_FILE).exists()
     if target is not None and target.is_dir():
-        had_lock = (target / LOCK_FILE).exists()
         lock = _claim(target)  # before anything in it is looked at: it may be a running test's
         try:
             claim = claim_out_dir(target, target, replace=replace, keep=(LOCK_FILE,))
@@ -742,10 +742,26 @@ def cmd_launch(args: Any) -> int:
         code = 128 + exc.signum
         print(f"rthm launch: interrupted ({exc}): the rig was made safe and every service of "
               "this host stopped", file=sys.stderr)
-    if launcher.orchestrating and code != 0 and launcher.problem is None:
-        claim.abandon(keep=(LOCK_FILE,))  # the test never began: the run it was to replace back
+    if launcher.orchestrating and code != 0 and launcher.problem is None \
+            and claim.aside is not None:
+        # the test never began: the run it was to replace comes back, and this launch's
+        # service logs (why it never began) go beside it, not into it
+        beside, n = out.with_name(f"{out.name}-failed-start"), 1
+        while beside.exists():
+            n += 1
+            beside = out.with_name(f"{out.name}-failed-start-{n}")
+        beside.mkdir()
+        for child in list(out.iterdir()):
+            if child != claim.aside and child.name not in (LOCK_FILE, MARK):
+                child.rename(beside / child.name)
+        claim.abandon(keep=(LOCK_FILE,))
+        lock.close()
+        if not had_lock:  # the old run's folder as it was: without this launch's lock
+            (out / LOCK_FILE).unlink(missing_ok=True)
+        print(f"rthm launch: the test never began: {out} holds the run it was to replace "
+              f"again; this launch's logs are in {beside}", file=sys.stderr)
     else:
-        claim.commit()
+        claim.commit()  # a failed start's logs stay in the folder it took: why it failed
     if not launcher.orchestrating:
         lock.close()
         return code
