@@ -9,7 +9,7 @@ and ``analysis_figures`` evaluate them for one resolved configuration.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -480,19 +480,26 @@ def _or_none(value: float) -> float | None:
     return value if math.isfinite(value) else None
 
 
-def _loop_response(p: _Params, config: Mapping[str, Any], s: complex,
-                   extra_delay: float) -> complex:
+def _loop_response(p: _Params, config: Mapping[str, Any],
+                   extra_delay: float) -> Callable[[complex], complex]:
     """Q(s): what the actuation makes of the mass's motion (the predictor's response, then
     the sampling T/2, the computation, the motor's dead time and lag); 1 for an ideal loop."""
     kind = str(_section(config, "predictor").get("kind", "polynomial"))
+    delay = p.pure_delay() + extra_delay
     if kind == "polynomial" and p.horizon > 0:
         w = polynomial_weights(p.degree, p.samples, p.horizon, p.period)
         ages = (p.samples - 1 - np.arange(p.samples)) * p.period
-        lead = complex(np.sum(w * np.exp(-s * ages)))
+
+        def lead(s: complex) -> complex:
+            return complex(np.sum(w * np.exp(-s * ages)))
     else:  # a model's prediction: taken as exact, a pure lead by the horizon
-        lead = complex(np.exp(s * p.horizon))
-    delay = p.pure_delay() + extra_delay
-    return lead * complex(np.exp(-s * delay)) / (1.0 + s * p.lag)
+        def lead(s: complex) -> complex:
+            return complex(np.exp(s * p.horizon))
+
+    def q(s: complex) -> complex:
+        return lead(s) * complex(np.exp(-s * delay)) / (1.0 + s * p.lag)
+
+    return q
 
 
 def hybrid_modes(config: Mapping[str, Any], *, extra_delay: float = 0.0,
@@ -549,6 +556,7 @@ def hybrid_modes(config: Mapping[str, Any], *, extra_delay: float = 0.0,
             raise ValueError(f"substructure: {exc}") from exc
         A, B, C, D = model.A, model.B[:, 1], model.C[0], float(model.D[0, 1])
     else:  # a load case: the force does not follow the mass, the mass's own mode only
+        table = None
         A, B, C, D = np.zeros((0, 0)), np.zeros(0), np.zeros(0), 0.0
     n = A.shape[0]
     k_P = p.m_P * p.omega0**2
@@ -564,8 +572,10 @@ def hybrid_modes(config: Mapping[str, Any], *, extra_delay: float = 0.0,
             return complex(D)
         return complex(C @ np.linalg.solve(s * np.eye(n) - A, B) + D)
 
+    loop = _loop_response(p, config, extra_delay)
+
     def f(s: complex, weight: float) -> complex:
-        q = 1.0 + weight * (_loop_response(p, config, s, extra_delay) - 1.0)
+        q = 1.0 + weight * (loop(s) - 1.0)
         damper = weight * c_v
         if amplitude is not None and tau_c > 0:
             damper += weight * 4.0 * tau_c / (math.pi * p.r**2 * amplitude * max(abs(s.imag),
@@ -573,15 +583,14 @@ def hybrid_modes(config: Mapping[str, Any], *, extra_delay: float = 0.0,
         mass = p.m_P + weight * p.J_w / p.r**2
         return (mass * s * s + (b_P + damper) * s + k_P - G(s) * q - stiff * (q - 1.0))
 
-    # the baseline's modes: the coupled state matrix's oscillating eigenvalues
-    full = np.zeros((n + 2, n + 2))
-    full[0, 1] = 1.0
-    full[1, 0] = (-k_P + D) / p.m_P
-    full[1, 1] = -b_P / p.m_P
-    full[1, 2:] = C / p.m_P
-    full[2:, 0] = B
-    full[2:, 2:] = A
-    roots = sorted((lam for lam in np.linalg.eigvals(full) if lam.imag > 0), key=abs)
+    # the baseline's modes: its state matrix's oscillating eigenvalues (the mass alone in a
+    # load case)
+    if table is not None:
+        base = models.coupled_baseline(table, m_P=p.m_P, k_P=k_P, b_P=b_P, g=0.0,
+                                       dt=p.period).state_space()[0]
+    else:
+        base = np.array([[0.0, 1.0], [-k_P / p.m_P, -b_P / p.m_P]])
+    roots = sorted((lam for lam in np.linalg.eigvals(base) if lam.imag > 0), key=abs)
     # wire detached (free decay): the loop does not touch the mass
     last = 0.0 if mode == "free_decay" else 1.0
     out = []
