@@ -85,15 +85,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     claim = claim_out_dir(Path(args.out) if args.out else None,
                           Path("runs") / _run_name(args.case, name),
                           replace=getattr(args, "replace", False))
-    out = claim.path
-    try:
+    with claim as out:  # on any failure the run it was to replace comes back
         with progress_bar(f"run {name}") as update:
             result = mil.run(config, case=name, progress=update, events=args.event)
         report = write_run(result, out, report=not args.no_report)
-    except BaseException:  # an interrupt too: the run it was to replace comes back
-        claim.abandon()
-        raise
-    claim.commit()
     print(f"case {name} ({config.run.mode}, {config.run.duration:g} s) -> {out}")
     ended = result.kpis.get("ended")
     if ended:
@@ -118,11 +113,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     claim = claim_out_dir(Path(args.out) if args.out else None,
                           Path("runs") / f"sweep_{_run_name(args.case, name)}",
                           replace=getattr(args, "replace", False))
-    out = claim.path
     n = 1
     for _, values in grid:
         n *= len(values)
-    try:
+    with claim as out:  # on any failure the sweep it was to replace comes back
         with progress_bar(f"sweep {name} ({n} runs)") as update:
             rows = sweep.run_grid(config, grid, case=name, jobs=args.jobs, metrics=metrics,
                                   progress=update)
@@ -131,10 +125,6 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         if pivot:
             (out / "pivot.md").write_text(pivot)
         heat = sweep.write_heatmap(rows, metric, out)
-    except BaseException:  # the sweep it was to replace comes back
-        claim.abandon()
-        raise
-    claim.commit()
     print(md_path.read_text(), end="")
     if pivot:
         print()

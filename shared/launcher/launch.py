@@ -353,14 +353,10 @@ class Launcher:
             lat = self.latest.get("latency", {})
             cmd = self.latest.get("motor_cmd", {})
             act = self.latest.get("actuator", {})
-            def value(v: Any, scale: float, unit: str, digits: int) -> str:
-                v = float(v) if isinstance(v, int | float) else math.nan
-                return f"{scale * v:.{digits}f} {unit}" if math.isfinite(v) else "-"
-
             print(f"rthm launch: t {t:.0f} / {duration:g} s, {cmd.get('state', 'no command yet')}"
-                  f", loop latency {value(lat.get('latency'), 1e3, 'ms', 1)}, actuator "
-                  f"{value(act.get('delay'), 1e3, 'ms', 1)}, force reference "
-                  f"{value(cmd.get('force_ref'), 1.0, 'N', 2)}", file=sys.stderr, flush=True)
+                  f", loop latency {_shown(lat.get('latency'), 1e3, 'ms', 1)}, actuator "
+                  f"{_shown(act.get('delay'), 1e3, 'ms', 1)}, force reference "
+                  f"{_shown(cmd.get('force_ref'), 1.0, 'N', 2)}", file=sys.stderr, flush=True)
             return
         lat = self.latest.get("latency", {})
         cmd = self.latest.get("motor_cmd", {})
@@ -863,6 +859,12 @@ def _add_host_steal(launcher: Launcher, result: Any, duration: float) -> None:
 
 
 _RECORD = re.compile(r"^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3} \S+ ([A-Z]+) ")
+
+
+def _shown(value: Any, scale: float, unit: str, digits: int) -> str:
+    """``value·scale`` with its unit for a status line; "-" for none or a non-finite one."""
+    v = float(value) if isinstance(value, int | float) else math.nan
+    return f"{scale * v:.{digits}f} {unit}" if math.isfinite(v) else "-"
 
 
 def cause_line(lines: list[str]) -> str:

@@ -164,6 +164,16 @@ class Claim:
         self.path, self.created, self.aside = path, created, aside
         self.parents = parents  # folders above it that the claim created, nearest first
 
+    def __enter__(self) -> Path:
+        return self.path
+
+    def __exit__(self, kind: type[BaseException] | None, *_: object) -> None:
+        """Commit when the run was written; abandon on any exception (an interrupt too)."""
+        if kind is None:
+            self.commit()
+        else:
+            self.abandon()
+
     def commit(self) -> None:
         if self.aside is not None and self.aside.exists():
             shutil.rmtree(self.aside)
