@@ -1,6 +1,7 @@
 """Substructure: the numerical model (with Froude scaling), stepped once per predicted
-sample; its force reference echoes the sample time ``t`` it was computed from, so the rig side
-measures the whole loop latency on its own clock (DESIGN §4)."""
+sample from the test's start (the ``t`` of the start command: test time 0), held at rest
+before it; its force reference echoes the sample time ``t`` it was computed from, so the rig
+side measures the whole loop latency on its own clock (DESIGN §4)."""
 
 from __future__ import annotations
 
@@ -29,7 +30,13 @@ class SubstructureService(Service):
         self._version = version
         if self.model.last_t is not None and msg["t"] <= self.model.last_t:
             return True
-        out = self.model.step(msg["t"], msg["x_pred"], msg["horizon_sub"])
+        t0 = self.start_t
+        if t0 is None or msg["t"] < t0:
+            # before the test: the model waits at rest (an operator may hold the armed rig for
+            # minutes); its first step is the test's first sample, at load time 0
+            out = self.model.hold(msg["t"], msg["x_pred"])
+        else:
+            out = self.model.step(msg["t"], msg["x_pred"], msg["horizon_sub"], t0=t0)
         # x_N and F_ext stand for the model's time t + horizon_sub (SubstructureOutput)
         self.publish("force_ref", msg["t"], force_ref=out.force, x_N=out.x_N,
                      F_ext=out.F_ext if out.F_ext == out.F_ext else 0.0)

@@ -353,6 +353,17 @@ def build_parser() -> argparse.ArgumentParser:
                     help="clear the --out folder of the finished run it holds first (a running "
                     "launch's folder is never touched)")
     sp.add_argument("--no-report", action="store_true")
+    sp.add_argument("--console", nargs="?", const="127.0.0.1:8470", metavar="[HOST:]PORT",
+                    help="serve the operator console (default 127.0.0.1:8470; port 0 picks a "
+                    "free one): live plots, service health, arm / start / stop and E-STOP; the "
+                    "launcher then arms and starts when the operator says so there "
+                    "(docs/operations.md)")
+    sp.add_argument("--auto-start", action="store_true",
+                    help="with --console: arm and start on the launcher's own timeline, as "
+                    "without a console (the page watches and can stop or E-STOP)")
+    sp.add_argument("--console-token", metavar="TOKEN",
+                    help="the console's access token (default: a fresh random one, printed "
+                    "with its address)")
     sp.set_defaults(func=cmd_launch)
 
     sp = sub.add_parser("messages", help="the stream reference (docs/messages.md)")

@@ -31,6 +31,18 @@ def model_times(force_ref: dict[str, np.ndarray] | None,
     return np.where(same, t_ref + h[idx], np.nan)
 
 
+def test_start(streams: dict[str, dict[str, np.ndarray]]) -> float:
+    """The rig time the test began at: the ``t`` of the orchestrating launcher's first start
+    in the log (0 when the log holds none). An operator at the console starts the test when
+    ready, so its time 0 is there, not at the rig clock's 0."""
+    control = streams.get("control")
+    if control is None or not control["t"].size:
+        return 0.0
+    ours = (control["command"] == "start") & np.char.startswith(
+        control["source"].astype(str), "orchestrator@")
+    return float(np.min(control["t"][ours])) if ours.any() else 0.0
+
+
 def collect(out: Path, config: Config, case: str) -> Any:
     """Build a RunResult from the logger's MCAP file: the loop signals on the state grid."""
     from rthm.cases import initial_tension, load_signal
@@ -45,8 +57,9 @@ def collect(out: Path, config: Config, case: str) -> Any:
     T = config.loop.period
     if "predicted" not in streams or "motor_cmd" not in streams:
         raise ConfigError("the log holds no loop data (predicted/motor_cmd missing)")
+    t0 = test_start(streams)
     tp = streams["predicted"]["t"]
-    logged = np.unique(tp[(tp >= -1e-9) & (tp < config.run.duration - 1e-9)])
+    logged = np.unique(tp[(tp >= t0 - 1e-9) & (tp < t0 + config.run.duration - 1e-9)])
     # the loop's grid, whole: a sample lost on the way to the log (a dropped message, a
     # stalled host) is a row held from the one before, not a gap that would shift the
     # baseline (simulated a period a row) and every later row against it
@@ -123,7 +136,7 @@ def collect(out: Path, config: Config, case: str) -> Any:
         p50, p90, p99, p999 = np.nanpercentile(lat, [50, 90, 99, 99.9])
         result.kpis["latency"] = {
             "median": float(p50), "p90": float(p90), "p99": float(p99), "p999": float(p999),
-            "max": float(np.nanmax(lat)), "t_max": float(t[int(np.nanargmax(lat))]),
+            "max": float(np.nanmax(lat)), "t_max": float(sig["t"][int(np.nanargmax(lat))]),
             "age_median": float(np.nanmedian(sig["age"])),
         }
     actuator = streams.get("actuator")

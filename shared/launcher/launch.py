@@ -6,7 +6,11 @@ The orchestrating launcher waits until every service of the deployment (on any h
 declared its liveliness token and runs its configuration, then picks the rig clock's epoch
 (:data:`PREROLL` ahead) and gives it to its host's services, which only then set up; it arms
 once all are set up, starts at rig time 0, stops after the case's duration, and builds the
-same outputs as ``rthm run`` from the logger's MCAP file. A launcher on another host
+same outputs as ``rthm run`` from the logger's MCAP file. With ``--console`` it serves the
+operator console (:mod:`rthm.launcher.console`) and, unless ``--auto-start``, arms and starts
+when the operator says so there: the test's time 0 is the start, wherever it falls on the rig
+clock (the ``t`` of the start command, which the substructure and the collection read). A
+launcher on another host
 (``--host NAME``) starts its services and ends them when the orchestrator stops the test. If
 a service dies or never appears, everything is stopped and the launcher exits non-zero
 naming it.
@@ -24,6 +28,7 @@ import sys
 import threading
 import time
 import tomllib
+from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -62,6 +67,7 @@ PREROLL = 3.0
 of the rig host set up in the first 2 s (arm at rig time -1 s), then the loop runs a second
 before the start; hardware adds its answer timeouts (:meth:`Launcher.preroll`)."""
 ARM_AT = -1.0  # rig time of the arm [s]
+ARM_SETTLE = 1.0  # s an operator's arm holds the initial tension before a start is taken
 
 
 def service_file(
@@ -208,7 +214,23 @@ class Launcher:
         self.orchestrator_seen = threading.Event()
         self.orchestrator_gone = threading.Event()  # its launcher's token went away
         self.problem: str | None = None  # what ended the test early
-        self.ended_at = math.nan  # rig time of that end
+        self.ended_at = math.nan  # test time of that end
+        # the operator console (rthm.launcher.console), when one is served
+        self.console: Any = None
+        self.operator = False  # arm and start wait for the operator's word at the console
+        self.case = ""
+        self.t0 = math.inf  # rig time of the start: test time 0 (inf before it)
+        self.armed_at = math.inf
+        self.phase = "starting"
+        self.events: deque[tuple[float, str]] = deque(maxlen=200)
+        self.requests: deque[str] = deque()  # arm / start from the console, in order
+        self.console_estop: str | None = None  # "who at when" of an E-STOP at the console
+        self.early_stop: str | None = None  # who stopped the test early at the console
+        self.report_name = ""
+        self.verdict: list[str] = []
+        self._control_pub: Any = None
+        self._control_lock = threading.Lock()
+        self.stopped_session = False
 
     # -- processes -------------------------------------------------------------------------
     def _spawn(self, members: tuple[str, ...], paths: list[Path]) -> None:
@@ -316,9 +338,109 @@ class Launcher:
             pass
 
     def _control(self, publisher: Any, command: str, t: float) -> None:
-        publisher.put(messages.encode("control", seq=self.control_seq, t=t, command=command,
-                                      source=self.source, run=self.run_id))
-        self.control_seq += 1
+        with self._control_lock:  # the console's E-STOP comes from its own thread
+            publisher.put(messages.encode("control", seq=self.control_seq, t=t,
+                                          command=command, source=self.source, run=self.run_id))
+            self.control_seq += 1
+
+    def say(self, text: str) -> None:
+        """A line for the operator: standard error, and the console's message list."""
+        print(f"rthm launch: {text}", file=sys.stderr, flush=True)
+        self.events.append((time.time(), text))
+
+    # -- the console's side ----------------------------------------------------------------
+    def test_time(self) -> float:
+        """s since the start (rig time before it)."""
+        t = self.rig_time()
+        return t - self.t0 if self.t0 < math.inf else t
+
+    def console_state(self) -> dict[str, Any]:
+        """What the console page shows of the launcher (rthm.launcher.console)."""
+        where = {name: h for h, spec in self.dep.hosts.items() for s in spec.services
+                 for name in s.split("+")}
+        with self._lock:
+            alive = sorted(self.alive)
+        cmd = self.latest.get("motor_cmd", {})
+        t = self.rig_time() if self.epoch < math.inf else None
+        started = self.t0 < math.inf
+        return {
+            "case": self.case, "rig": self.dep.rig, "host": self.host.name,
+            "run": self.run_id, "phase": self.phase, "operator": self.operator,
+            "t": t, "test_time": self.test_time() if t is not None else None,
+            "started": started, "duration": self.config.run.duration,
+            "services": [{"name": n, "host": where.get(n, "?"), "alive": n in alive}
+                         for n in self.dep.all_services()],
+            "actuation": {"state": cmd.get("state"), "enabled": cmd.get("enabled"),
+                          "t": cmd.get("t")},
+            "latency": self.latest.get("latency", {}).get("latency"),
+            "actuator_delay": self.latest.get("actuator", {}).get("delay"),
+            "can": self._allowed(),
+            "problem": self.problem or self.early_stop,
+            "events": [{"time": w, "text": x} for w, x in list(self.events)[-40:]],
+            "report": self.report_name, "verdict": self.verdict,
+        }
+
+    def _allowed(self) -> list[str]:
+        can = ["estop"]
+        if self.phase in ("ready", "armed", "running", "waiting for services", "setting up"):
+            can.append("stop")
+        if self.operator and self.phase == "ready":
+            can.append("arm")
+        if self.operator and self.phase == "armed" and \
+                self.rig_time() - self.armed_at >= ARM_SETTLE:
+            can.append("start")
+        return can
+
+    def request(self, command: str, who: str) -> str:
+        """An operator's command from the console: the answer shown on the page, "refused:
+        …" when it cannot be taken now. An E-STOP is sent at once, whatever the phase."""
+        if command == "estop":
+            t = self.rig_time() if self.epoch < math.inf else -1e6
+            if self._control_pub is not None:
+                self._control(self._control_pub, "estop", max(t, -1e6))
+            if self.console_estop is None:
+                self.console_estop = f"{who} at t = {self.test_time():.2f} s" \
+                    if self.epoch < math.inf else who
+            self.say(f"E-STOP from {who}")
+            return "E-STOP sent: the actuation ramps to its safe state and disables the drive"
+        if command not in self._allowed():
+            return f"refused: {command} is not possible while {self.phase}"
+        if command == "stop":
+            self.early_stop = who
+            self.say(f"stop from {who}")
+            return "stopping: the actuation makes the rig safe, then the report is written"
+        self.requests.append(command)
+        self.say(f"{command} from {who}")
+        return f"{command}: taken"
+
+    def service_status(self) -> dict[str, dict[str, Any]]:
+        """Each service's state and counters, as its status queryable answers."""
+        out: dict[str, dict[str, Any]] = {}
+        session = getattr(self, "session", None)
+        for name in self.dep.all_services():
+            if session is None or self.stopped_session:
+                out[name] = {"state": "-"}
+                continue
+            try:
+                st = status_of(session, self.dep.rig, name, timeout=0.3)
+            except TimeoutError:
+                out[name] = {"state": "no answer"}
+                continue
+            except Exception:  # the session closing under the query
+                out[name] = {"state": "-"}
+                continue
+            inboxes = st.get("inboxes", {}) if isinstance(st.get("inboxes"), dict) else {}
+            counters = st.get("counters", {}) if isinstance(st.get("counters"), dict) else {}
+            sums = {key: int(sum(v.get(key, 0) for v in inboxes.values()
+                                 if isinstance(v, dict))) for key in ("bad", "stale", "future")}
+            out[name] = {
+                "state": str(st.get("state", "?")), "ready": bool(st.get("ready")),
+                "overruns": int(counters.get("overruns", 0)), "malformed": sums["bad"],
+                "stale": sums["stale"] + int(counters.get("stale_refs", 0)),
+                "future": sums["future"], "safe_entries": counters.get("safe_entries"),
+                "reason": st.get("reason"), "pid": st.get("pid"),
+            }
+        return out
 
     def _dead(self) -> str | None:
         for name, p in self.procs.items():
@@ -389,6 +511,10 @@ class Launcher:
                 messages.STREAMS["control"].key(self.dep.rig),
                 congestion_control=zenoh.CongestionControl.BLOCK, express=True,
             )
+            self._control_pub = control
+            self.stopped_session = False
+            if self.console is not None:
+                self.console.attach(session, self.dep.rig)
             # the other hosts' launchers end their services when this one goes
             self._token = session.liveliness().declare_token(
                 f"rthm/{self.dep.rig}/{LAUNCHER_TOKEN}/{self.host.name}")
@@ -423,7 +549,7 @@ class Launcher:
             previous = {sig: signal.signal(sig, on_signal)
                         for sig in (signal.SIGINT, signal.SIGTERM)}
             code = 1
-            self.steal = StealMeter(self.rig_time)
+            self.steal = StealMeter(lambda: self.rig_time() - self.t0)  # test time
             try:
                 if self.orchestrating:  # the host the test is judged on: the rig's
                     self.steal.start()
@@ -436,10 +562,10 @@ class Launcher:
                 code = self._orchestrate(control, duration) if self.orchestrating \
                     else self._follow()
             except Interrupted as exc:
-                if self.orchestrating and self.problem is None and self.epoch < math.inf:
-                    # before the epoch the test has not begun: nothing to report
+                if self.orchestrating and self.problem is None and self.t0 < math.inf:
+                    # before the start the test has not begun: nothing to report
                     self.problem = f"interrupted by {exc} at the launcher"
-                    self.ended_at = self.rig_time()
+                    self.ended_at = self.test_time()
                 raise
             finally:
                 cleaning.set()
@@ -474,12 +600,16 @@ class Launcher:
                     self.problem = (f"service {name} exited with code {rc} while stopping: "
                                     f"{self._log_tail(name)}")
                     self.ended_at = duration
-                    print(f"rthm launch: {self.problem}", file=sys.stderr)
+                    self.say(self.problem)
                     code = 1
                 for sig, handler in previous.items():
                     signal.signal(sig, handler)
                 if self.status_line:
                     sys.stderr.write("\n")
+                self.stopped_session = True
+                self._control_pub = None
+                if self.console is not None:
+                    self.console.detach()
                 if orchestrator_sub is not None:
                     orchestrator_sub.undeclare()
                 self._token.undeclare()
@@ -494,9 +624,9 @@ class Launcher:
         where = {name: h for h, spec in self.dep.hosts.items() for s in spec.services
                  for name in s.split("+")}
         told: tuple[frozenset[str], float] = (frozenset(wanted), time.monotonic())
-        print(f"rthm launch: started {len(self.procs)} process(es) on host {self.host.name}; "
-              f"waiting for {len(wanted)} services on {', '.join(self.dep.hosts)} (up to "
-              f"{self.startup:g} s)", file=sys.stderr, flush=True)
+        self.say(f"started {len(self.procs)} process(es) on host {self.host.name}; "
+                 f"waiting for {len(wanted)} services on {', '.join(self.dep.hosts)} (up to "
+                 f"{self.startup:g} s)")
         while time.monotonic() < deadline:
             dead = self._dead()
             if dead:
@@ -510,8 +640,8 @@ class Launcher:
                     now - told[1] >= 3 * WAIT_EVERY:
                 told = (frozenset(missing), now)
                 names = ", ".join(f"{m} (host {where.get(m, '?')})" for m in sorted(missing))
-                print(f"rthm launch: waiting for services: {len(wanted) - len(missing)}/"
-                      f"{len(wanted)} alive, missing {names}", file=sys.stderr, flush=True)
+                self.say(f"waiting for services: {len(wanted) - len(missing)}/"
+                         f"{len(wanted)} alive, missing {names}")
             time.sleep(0.05)
         with self._lock:
             never = sorted(wanted - self.alive)
@@ -567,34 +697,52 @@ class Launcher:
 
     def _orchestrate(self, control: Any, duration: float) -> int:
         clock = self.rig_time
+        self.phase = "waiting for services"
         problem = self._wait_alive(self.spawned + self.startup) or self._check_configs()
         if problem:
-            print(f"rthm launch: {problem}", file=sys.stderr)
+            self.phase = "failed"
+            self.say(problem)
             return 1
         preroll = self.preroll()
         up = time.monotonic() - self.spawned
         self.epoch = time.monotonic() + preroll
         write_epoch(self.epoch_file, self.epoch, self.run_id)
-        print(f"rthm launch: every service is up after {up:.1f} s; the test starts in "
-              f"{preroll:g} s", file=sys.stderr, flush=True)
+        self.phase = "setting up"
+        self.say(f"every service is up after {up:.1f} s; " + (
+            "they set up, then the console's Arm and Start begin the test" if self.operator
+            else f"the test starts in {preroll:g} s"))
         problem = self._wait_ready()
-        while problem is None and clock() < ARM_AT:
-            problem = self._dead()
-            time.sleep(0.01)
+        if problem is None and self.operator:
+            problem = self._operator_start(control)
+        elif problem is None:
+            while problem is None and clock() < ARM_AT:
+                problem = self._dead() or self._console_stop()
+                time.sleep(0.01)
+            if problem is None:
+                self._control(control, "arm", clock())
+                self.phase = "armed"
+                while clock() < 0.0:
+                    time.sleep(0.001)
+                self.t0 = 0.0  # the start's t: test time 0 is rig time 0
+                self._control(control, "start", self.t0)
         if problem:  # before the start: nothing to report
-            print(f"rthm launch: {problem}", file=sys.stderr)
+            self.phase = "failed"
+            self.say(problem)
             return 1
-        self._control(control, "arm", clock())
-        while clock() < 0.0:
-            time.sleep(0.001)
-        self._control(control, "start", clock())
+        self.phase = "running"
+        t0 = self.t0
         problem = None
-        while clock() < duration:
+        while clock() - t0 < duration:
             problem = self._dead()
             if problem:
                 break
             if self.foreign_stop is not None:
                 problem = f"{self.foreign_stop} (not this launcher)"
+                break
+            if self.console_estop is not None:
+                problem = f"E-STOP at the console ({self.console_estop})"
+                break
+            if self.early_stop is not None:
                 break
             problem = self._went_safe()
             if problem:
@@ -608,12 +756,22 @@ class Launcher:
                         break
                     time.sleep(0.05)
                 break
-            self._print_status(clock(), duration)
-            time.sleep(0.1)
+            self._print_status(clock() - t0, duration)
+            time.sleep(0.1 if self.console is None else 0.05)
         self._control(control, "estop" if problem else "stop", clock())
+        self.phase = "stopping"
         if problem:
-            self.problem, self.ended_at = problem, clock()
-            print(f"\nrthm launch: {problem}; stopped the test", file=sys.stderr)
+            self.problem, self.ended_at = problem, clock() - t0
+            if self.status_line:
+                sys.stderr.write("\n")
+            self.say(f"{problem}; stopped the test")
+        elif self.early_stop is not None:
+            self.ended_at = clock() - t0
+            self.early_stop = f"stopped by the operator ({self.early_stop}) at t = " \
+                f"{self.ended_at:.2f} s"
+            if self.status_line:
+                sys.stderr.write("\n")
+            self.say(f"{self.early_stop}; the report covers the test up to then")
         key = self._process_of("actuation")
         if key == "actuation":  # its own process ends after the disable
             try:
@@ -630,6 +788,53 @@ class Launcher:
                 time.sleep(0.05)
         time.sleep(0.3)
         return 1 if problem else 0
+
+    def _console_stop(self) -> str | None:
+        """An E-STOP or stop from the console before the start (the test never begins)."""
+        if self.console_estop is not None:
+            return f"E-STOP at the console ({self.console_estop}) before the start"
+        if self.early_stop is not None:
+            return f"stopped by the operator ({self.early_stop}) before the start"
+        if self.foreign_stop is not None:
+            return f"{self.foreign_stop} (not this launcher) before the start"
+        return None
+
+    def _operator_start(self, control: Any) -> str | None:
+        """Operator mode: arm when the console says Arm, start when it says Start (at least
+        :data:`ARM_SETTLE` after the arm); sets :attr:`t0`. The problem that ended the wait,
+        or None."""
+        self.phase = "ready"
+        self.say(f"ready: arm the rig at the console ({self.console.url if self.console else ''})"
+                 "; nothing moves until then")
+        waited = time.monotonic()
+        for command in ("arm", "start"):
+            while True:
+                problem = self._dead() or self._console_stop()
+                if problem is None and command == "start":
+                    problem = self._went_safe()
+                if problem:
+                    return problem
+                if self.requests and self.requests[0] == command:
+                    self.requests.popleft()
+                    break
+                if self.requests:  # out of turn (the page refuses these): dropped
+                    self.requests.popleft()
+                if not self.status_line and time.monotonic() - waited >= 3 * PLAIN_EVERY:
+                    waited = time.monotonic()
+                    self.say(f"waiting for the operator's {command} at the console")
+                time.sleep(0.01)
+            t = self.rig_time()
+            if command == "arm":
+                self._control(control, "arm", t)
+                self.armed_at = t
+                self.phase = "armed"
+                self.say(f"armed at rig time {t:.2f} s: the drive holds the initial tension; "
+                         f"Start at the console begins the test (after {ARM_SETTLE:g} s)")
+            else:
+                self.t0 = t
+                self._control(control, "start", t)
+                self.say(f"started by the operator at rig time {t:.2f} s (test time 0)")
+        return None
 
     def _check_configs(self) -> str | None:
         """Every service of the deployment, on any host, runs this launcher's configuration:
@@ -679,7 +884,6 @@ class Launcher:
 
 def cmd_launch(args: Any) -> int:
     from rthm.cases import resolve
-    from rthm.results.output import write_run
 
     hardware: dict[str, Any] = {}
     for text in getattr(args, "set_hardware", []):
@@ -728,9 +932,15 @@ def cmd_launch(args: Any) -> int:
         lock = _claim(claim.path)
     out = launcher.out = claim.path
     launcher.lock_fd = lock.fileno()
+    launcher.case = name
+    console = None
     try:
+        if getattr(args, "console", None) and launcher.orchestrating:
+            console = _open_console(launcher, args, out)
         code = launcher.run(config.run.duration)
     except ConfigError:  # before anything ran (no Zenoh session): the folder as it was
+        if console is not None:
+            console.close()
         lock.close()
         claim.abandon()
         raise
@@ -761,13 +971,60 @@ def cmd_launch(args: Any) -> int:
     if not launcher.orchestrating:
         lock.close()
         return code
-    if code != 0:
-        return _report_incomplete(launcher, out, config, name, code, report=not args.no_report)
+    try:
+        code = _outputs(launcher, out, config, name, code, args, dep)
+    finally:
+        if console is not None:
+            _linger(launcher, console)
+    return code
+
+
+def _open_console(launcher: Launcher, args: Any, out: Path) -> Any:
+    from rthm.launcher.console import Console, is_loopback, parse_address
+
+    host, port = parse_address(args.console)
+    console = Console(launcher, host=host, port=port, out=out, token=args.console_token)
+    launcher.console = console
+    launcher.operator = not args.auto_start
+    console.start()
+    launcher.say(f"operator console at {console.url}" + (
+        "" if is_loopback(console.host) else " (plain HTTP: reach it through an SSH tunnel "
+        "or a trusted network; the token is its only lock)"))
+    return console
+
+
+def _linger(launcher: Launcher, console: Any) -> None:
+    """After the run: an operator's console stays up with the verdict and the report until
+    its Close button or a signal; an --auto-start one closes with the launcher."""
+    try:
+        if launcher.operator:
+            launcher.phase = "ended"
+            launcher.say("the run has ended: the console shows its report until you press "
+                         "Close there (or Ctrl-C here)")
+            while not console.closed.wait(0.2):
+                pass
+    except KeyboardInterrupt:
+        pass
+    finally:
+        console.close()
+
+
+def _outputs(launcher: Launcher, out: Path, config: Config, name: str, code: int, args: Any,
+             dep: Deployment) -> int:
+    """The report and the summary after a launch: the exit code."""
+    from rthm.results.output import summary_lines, write_run
+
+    launcher.phase = "writing the report"
+    if code != 0 or launcher.early_stop is not None:
+        code = _report_incomplete(launcher, out, config, name, code, report=not args.no_report)
+        launcher.phase = "ended"
+        return code
     result = collect(out, config, name)
     _add_host_steal(launcher, result, config.run.duration)
     report = write_run(result, out, report=not args.no_report)
-    from rthm.results.output import summary_lines
-
+    launcher.report_name = report.name if report is not None else ""
+    launcher.verdict = summary_lines(result.kpis)
+    launcher.phase = "ended"
     print(f"case {name} ({config.run.mode}, {config.run.duration:g} s) distributed on "
           f"{', '.join(dep.hosts)} -> {out}")
     for line in summary_lines(result.kpis):
@@ -825,24 +1082,27 @@ def _report_incomplete(launcher: Launcher, out: Path, config: Config, name: str,
     cause and the rig time it ended at). ``code`` is returned whatever happens here."""
     from rthm.results.output import write_run
 
-    if launcher.problem is None:
+    cause = launcher.problem or launcher.early_stop
+    if cause is None:
         return code  # it never started: there is nothing to report
-    ended = {"cause": launcher.problem, "t": launcher.ended_at}
+    ended = {"cause": cause, "t": launcher.ended_at}
     try:
         short = dataclasses.replace(config.run, duration=max(
             config.loop.period * 8, min(config.run.duration, launcher.ended_at)))
         result = collect(out, dataclasses.replace(config, run=short), name)
     except (ConfigError, ValueError, OSError) as exc:
-        print(f"rthm launch: incomplete run ({launcher.problem}, at rig time "
-              f"{launcher.ended_at:.2f} s); no report of it, too little was logged to judge "
-              f"({exc})", file=sys.stderr)
+        launcher.say(f"incomplete run ({cause}, at t = {launcher.ended_at:.2f} s); no report "
+                     f"of it, too little was logged to judge ({exc})")
         return code
     result.kpis["ended"] = ended
     _add_host_steal(launcher, result, short.duration)
     path = write_run(result, out, report=report)
-    print(f"rthm launch: incomplete run ({launcher.problem}, at rig time "
-          f"{launcher.ended_at:.2f} s): report of the data up to then: {path or out}",
-          file=sys.stderr)
+    from rthm.results.output import summary_lines
+
+    launcher.report_name = path.name if path is not None else ""
+    launcher.verdict = summary_lines(result.kpis)
+    launcher.say(f"incomplete run ({cause}, at t = {launcher.ended_at:.2f} s): report of the "
+                 f"data up to then: {path or out}")
     return code
 
 

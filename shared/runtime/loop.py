@@ -230,17 +230,20 @@ class NumericalSubstructure:
     def load(self, t: float) -> float:
         return float(load_signal(self.config, np.array([t]))[0])
 
-    def step(self, t_sample: float, x_pred: float, horizon_sub: float) -> SubstructureOutput:
+    def step(self, t_sample: float, x_pred: float, horizon_sub: float, *,
+             t0: float = 0.0) -> SubstructureOutput:
         """The output for the sample at ``t_sample`` (:class:`SubstructureOutput`).
 
         Hybrid: the model advances one period per sample (several after a lost one, input
         held) driven by the predicted position, with F_ext taken ``horizon_sub`` ahead, and
         gives F_N = k_N(x_N − x_P) (5.2) in model scale. Other modes: the load case at
-        ``t_sample``.
+        ``t_sample``. ``t0`` is the rig time the test began at: the load's time is
+        ``t_sample − t0`` (the returned ``t_model`` too).
         """
         if self.mode != "hybrid":  # the model does not move: its state held
-            return SubstructureOutput(self.load(t_sample), math.nan, self.position(), t_sample)
-        t_model = t_sample + horizon_sub
+            return SubstructureOutput(self.load(t_sample - t0), math.nan, self.position(),
+                                      t_sample - t0)
+        t_model = t_sample - t0 + horizon_sub
         F_ext = self.load(t_model)
         steps = 1 if self.last_t is None else max(1, round((t_sample - self.last_t) / self.period))
         u = np.array([self.scale.force(F_ext), self.scale.length(x_pred), self.g])
@@ -252,6 +255,20 @@ class NumericalSubstructure:
         self.last_t = t_sample
         return SubstructureOutput(float(self.scale.force_to_model(float(y[0]))), F_ext, x_N,
                                   t_model)
+
+    def hold(self, t_sample: float, x_pred: float) -> SubstructureOutput:
+        """The output for a sample before the test began: the model's state held where it
+        is (at rest), its force on the predicted position; the load at the ``load.offset`` the
+        rest state was found for (no step taken: the test's first sample is the model's first
+        step)."""
+        F_ext = self.config.load.offset
+        if self.mode != "hybrid":
+            return SubstructureOutput(F_ext, math.nan, self.position(), t_sample)
+        u = np.array([self.scale.force(F_ext), self.scale.length(x_pred), self.g])
+        _, y = self.model.step(self.x, u)
+        self.last_t = None
+        return SubstructureOutput(float(self.scale.force_to_model(float(y[0]))), F_ext,
+                                  self.position(), t_sample)
 
 
 @dataclass(frozen=True)

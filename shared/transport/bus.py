@@ -295,6 +295,9 @@ class Service:
         self.crashed = False  # a step run by another member's thread raised
         self.control_wakes: messages.Inbox | None = None  # whose waiters a command wakes
         self.stopped_by = ""  # the source of the stop or estop this service took
+        # the rig time the test began at: the t of the first start it took (None before); a
+        # launcher's operator starts the test when the console says so, not at t = 0
+        self.start_t: float | None = None
 
     # -- wiring ----------------------------------------------------------------------------
     def key(self, stream: str) -> str:
@@ -418,6 +421,8 @@ class Service:
                 log.warning("%s: refused %s from %s for run %r (this is run %r)", self.name,
                             command, source, msg["run"], self.settings.run)
                 continue
+            if command == "start" and self.start_t is None:
+                self.start_t = float(msg["t"])
             if command in ("stop", "estop"):
                 self.stopped_by = source
                 if command == "estop":

@@ -1,0 +1,291 @@
+"""The operator console (rthm.launcher.console): its HTTP API against a stand-in launcher, and
+the page driven in the distribution's headless Chromium over a real launch: six services alive,
+the plots advancing, Arm and Start taking the test, E-STOP putting the actuation in its safe
+state, the report opening with its verdict. Screenshots go to ``artifacts/screenshots``.
+
+In CI (``CI`` set) a missing Chromium fails the browser tests instead of skipping them:
+``.ci/run`` installs it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import pytest
+
+from rthm.config import ConfigError
+from rthm.launcher.console import Console, _finite, parse_address
+
+ROOT = Path(__file__).resolve().parents[1]
+ARTIFACTS = Path(os.environ.get("RTHM_ARTIFACTS", ROOT / "artifacts")) / "screenshots"
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+CHROMEDRIVER = shutil.which("chromedriver") or "/usr/bin/chromedriver"
+
+
+# -- the API, against a stand-in launcher ----------------------------------------------------
+class FakeLauncher:
+    def __init__(self) -> None:
+        self.asked: list[tuple[str, str]] = []
+        self.phase = "ready"
+
+    def console_state(self) -> dict[str, Any]:
+        return {"phase": self.phase, "t": float("nan"), "can": ["estop", "arm"]}
+
+    def request(self, command: str, who: str) -> str:
+        self.asked.append((command, who))
+        return f"{command}: taken" if command in ("arm", "estop") else \
+            f"refused: {command} is not possible while {self.phase}"
+
+    def service_status(self) -> dict[str, dict[str, Any]]:
+        return {"rig": {"state": "running"}}
+
+
+def call(url: str, *, method: str = "GET", token: str | None = None) -> tuple[int, Any]:
+    req = urllib.request.Request(url, method=method, data=b"" if method == "POST" else None)
+    if token is not None:
+        req.add_header("X-Rthm-Token", token)
+    try:
+        with urllib.request.urlopen(req, timeout=5) as answer:
+            body = answer.read()
+            code = answer.status
+    except urllib.error.HTTPError as err:
+        body, code = err.read(), err.code
+    kind = "json" if body[:1] in (b"{", b"[") else "text"
+    return code, json.loads(body) if kind == "json" else body.decode()
+
+
+@pytest.fixture
+def console(tmp_path: Path) -> Any:
+    (tmp_path / "report.html").write_text("<h1>report</h1>")
+    (tmp_path / "config.toml").write_text("secret = 1")
+    fake = FakeLauncher()
+    c = Console(fake, host="127.0.0.1", port=0, out=tmp_path, token="t0ken")
+    c.start()
+    yield c, fake
+    c.close()
+
+
+def test_the_api_needs_the_token_and_commands_need_it_in_a_header(console: Any) -> None:
+    c, fake = console
+    base = f"http://127.0.0.1:{c.port}"
+    code, page = call(base + "/")
+    assert code == 200 and "E-STOP" in page  # the page holds no data: it carries no secret
+    assert call(base + "/api/state")[0] == 403
+    assert call(base + "/api/state?token=wrong")[0] == 403
+    code, state = call(base + "/api/state?token=t0ken")
+    assert code == 200 and state["phase"] == "ready" and state["t"] is None  # NaN → null
+    assert state["status"] == {"rig": {"state": "running"}}
+    # a command with the token only in the address (a link, another site's form) is refused
+    assert call(base + "/api/estop?token=t0ken", method="POST")[0] == 403
+    assert fake.asked == []
+    code, answer = call(base + "/api/estop", method="POST", token="t0ken")
+    assert code == 200 and answer["ok"] and fake.asked == [("estop", "console@127.0.0.1")]
+    code, answer = call(base + "/api/start", method="POST", token="t0ken")
+    assert code == 409 and not answer["ok"] and "not possible" in answer["message"]
+    assert call(base + "/api/launch-missiles", method="POST", token="t0ken")[0] == 404
+
+
+def test_the_report_route_serves_report_files_only(console: Any) -> None:
+    c, _ = console
+    base = f"http://127.0.0.1:{c.port}/report/"
+    assert call(base + "report.html?token=t0ken") == (200, "<h1>report</h1>")
+    for name in ("config.toml", "..%2Fconfig.toml", "../report.html", ".rthm-run",
+                 "missing.png"):
+        code, _ = call(base + name + "?token=t0ken")
+        assert code == 404, name
+    assert call(base + "report.html")[0] == 403
+
+
+def test_the_series_refuse_a_bad_cursor(console: Any) -> None:
+    c, _ = console
+    code, body = call(f"http://127.0.0.1:{c.port}/api/series?since=x&token=t0ken")
+    assert code == 400 and "whole number" in body["error"]
+    code, body = call(f"http://127.0.0.1:{c.port}/api/series?since=0&token=t0ken")
+    assert code == 200 and body["points"] == [] and body["columns"][:2] == ["seq", "t"]
+
+
+@pytest.mark.parametrize(("text", "expected"), [
+    ("8471", ("127.0.0.1", 8471)), ("0.0.0.0:9000", ("0.0.0.0", 9000)),
+    ("[::1]:8000", ("::1", 8000)), ("localhost", ("localhost", 8470)),
+])
+def test_console_addresses(text: str, expected: tuple[str, int]) -> None:
+    assert parse_address(text) == expected
+
+
+@pytest.mark.parametrize("text", ["host:port", "127.0.0.1:70000", ":-1"])
+def test_bad_console_addresses_are_refused(text: str) -> None:
+    with pytest.raises(ConfigError, match="--console"):
+        parse_address(text)
+
+
+def test_a_taken_port_is_one_clear_error(console: Any, tmp_path: Path) -> None:
+    c, fake = console
+    with pytest.raises(ConfigError, match=r"cannot listen on 127\.0\.0\.1"):
+        Console(fake, host="127.0.0.1", port=c.port, out=tmp_path)
+
+
+def test_non_finite_values_become_null() -> None:
+    assert _finite({"a": [1.0, float("inf"), {"b": float("nan")}], "c": "x"}) == \
+        {"a": [1.0, None, {"b": None}], "c": "x"}
+
+
+# -- the page in a real browser over a real launch -------------------------------------------
+def browser(tmp: Path) -> Any:
+    """Headless Chromium under chromedriver (both from the distribution)."""
+    if not (Path(CHROMIUM).exists() and Path(CHROMEDRIVER).exists()):
+        if os.environ.get("CI"):
+            pytest.fail(f"no Chromium/chromedriver ({CHROMIUM}, {CHROMEDRIVER}): .ci/run "
+                        "installs the distribution's chromium and chromium-driver")
+        pytest.skip("no Chromium here (apt-get install chromium chromium-driver)")
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    options = webdriver.ChromeOptions()
+    options.binary_location = CHROMIUM
+    for arg in ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
+                "--no-first-run", "--disable-background-networking",
+                "--disable-component-update", "--disable-sync", "--window-size=1280,900",
+                f"--user-data-dir={tmp / 'chromium'}"):
+        options.add_argument(arg)
+    return webdriver.Chrome(service=Service(executable_path=CHROMEDRIVER), options=options)
+
+
+def wait_for(what: str, check: Any, timeout: float) -> Any:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = check()
+        if value:
+            return value
+        time.sleep(0.1)
+    raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
+
+
+def above_the_fold(driver: Any, selector: str) -> bool:
+    return bool(driver.execute_script(
+        "const e = document.querySelector(arguments[0]);"
+        "return e !== null && e.getBoundingClientRect().bottom <= window.innerHeight;",
+        selector))
+
+
+def first_safe_command_ns(out: Path) -> int:
+    """Receive time (wall clock, ns) of the first motor command in the safe state."""
+    from mcap.reader import make_reader
+
+    times = []
+    for path in sorted((out / "log").glob("run_*.mcap")):
+        with path.open("rb") as f:
+            for _, channel, message in make_reader(f).iter_messages():
+                if channel.topic.endswith("/motor_cmd"):
+                    body = msgpack.unpackb(message.data, raw=False)
+                    if body.get("state") == "safe":
+                        times.append(message.log_time)
+    assert times, "no motor command in the safe state was logged"
+    return min(times)
+
+
+@pytest.mark.zenoh
+def test_the_console_runs_a_test_from_the_browser(tmp_path: Path) -> None:
+    from test_distributed import RTHM, deployment, free_port
+
+    driver = browser(tmp_path)
+    out = tmp_path / "run"
+    err_path = tmp_path / "launch.err"
+    with err_path.open("w") as err:
+        proc = subprocess.Popen(
+            [*RTHM, "launch", str(deployment(tmp_path, free_port())), "--case", "hybrid_case1",
+             "--duration", "60", "--startup", "30", "--out", str(out), "--console",
+             "127.0.0.1:0"], stdout=subprocess.PIPE, stderr=err, text=True)
+    try:
+        url = wait_for("the console's address", lambda: next(
+            (w for line in err_path.read_text().splitlines() if "operator console at" in line
+             for w in line.split() if w.startswith("http://")), None), 30)
+        driver.get(url)
+        body = driver.find_element("tag name", "body")
+        wait_for("six services alive and the Arm button", lambda: body.get_attribute(
+            "data-alive") == "6" and driver.find_element("id", "arm").is_enabled(), 40)
+        rows = driver.find_elements("css selector", "#services tr[data-service]")
+        assert sorted(r.get_attribute("data-service") for r in rows) == sorted(
+            ["rig", "sensing", "estimation", "substructure", "actuation", "logger"])
+        assert all(r.get_attribute("data-alive") == "yes" for r in rows)
+        assert not driver.find_element("id", "start").is_enabled()  # not before the arm
+
+        def points() -> int:
+            return int(body.get_attribute("data-points") or 0)
+
+        before = wait_for("the first live points", points, 10)
+        wait_for("the plots to advance", lambda: points() > before + 20, 10)
+
+        driver.find_element("id", "arm").click()
+        wait_for("the armed actuation", lambda: driver.find_element(
+            "id", "actuation-state").text == "armed", 10)
+        wait_for("the Start button", lambda: driver.find_element("id", "start").is_enabled(),
+                 10)
+        driver.find_element("id", "start").click()
+        wait_for("the running test", lambda: body.get_attribute("data-phase") == "running"
+                 and driver.find_element("id", "actuation-state").text == "running", 10)
+        running = points()
+        wait_for("the plots to advance while running", lambda: points() > running + 100, 15)
+        ARTIFACTS.mkdir(parents=True, exist_ok=True)
+        driver.save_screenshot(str(ARTIFACTS / "console_running.png"))
+
+        driver.find_element("id", "estop").click()
+        clicked_ms = driver.execute_script("return window.rthmEstopAt;")
+        wait_for("the safe state on the page", lambda: driver.find_element(
+            "id", "actuation-state").text == "safe", 10)
+        link = wait_for("the report link", lambda: driver.find_element(
+            "id", "report-link").get_attribute("href") if driver.find_element(
+            "id", "report-box").is_displayed() else None, 90)
+        driver.save_screenshot(str(ARTIFACTS / "console_ended.png"))
+        safe_ms = first_safe_command_ns(out) / 1e6
+        print(f"E-STOP: click to the first safe motor command {safe_ms - clicked_ms:.1f} ms")
+        assert 0 < safe_ms - clicked_ms < 1000
+
+        driver.get(link)  # the report the run ended with: marked incomplete, verdict on top
+        assert "E-STOP at the console" in driver.find_element("css selector", ".note").text
+        assert above_the_fold(driver, ".verdict")
+        driver.save_screenshot(str(ARTIFACTS / "report_estop.png"))
+        driver.back()
+        wait_for("the Close button", lambda: driver.find_element("id", "close").is_displayed(),
+                 10)
+        driver.find_element("id", "close").click()
+        proc.wait(30)
+    finally:
+        driver.quit()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    err_text = err_path.read_text()
+    assert proc.returncode == 1, err_text  # an E-STOP ended it: not a clean run
+    assert "E-STOP at the console (console@127.0.0.1" in err_text
+    kpis = json.loads((out / "kpis.json").read_text())
+    assert kpis["ended"]["cause"].startswith("E-STOP at the console")
+    # test time from the operator's start (about 2 s of running), not the rig time (which
+    # includes the set-up, the wait for Arm and the second before Start)
+    assert 1.5 < kpis["ended"]["t"] < 10.0
+
+
+def test_reports_open_with_their_verdict_in_a_browser(tmp_path: Path) -> None:
+    """``rthm run hybrid_case2``'s report: the verdict above the fold of a 1280 × 900
+    window (the screenshot is an artifact)."""
+    out = tmp_path / "case2"
+    subprocess.run([sys.executable, "-m", "rthm.cli", "run", "hybrid_case2", "--out", str(out)],
+                   check=True, capture_output=True, timeout=300)
+    driver = browser(tmp_path)
+    try:
+        driver.get((out / "report.html").as_uri())
+        assert "not valid" in driver.find_element("css selector", ".verdict").text.lower()
+        assert above_the_fold(driver, ".verdict")
+        ARTIFACTS.mkdir(parents=True, exist_ok=True)
+        driver.save_screenshot(str(ARTIFACTS / "report_hybrid_case2.png"))
+    finally:
+        driver.quit()
