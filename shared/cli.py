@@ -68,6 +68,7 @@ def _run_name(case: str, name: str) -> str:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from rthm.cases import resolve
+    from rthm.results import anomalies
     from rthm.results.output import claim_out_dir, summary_lines, write_run
     from rthm.runtime import mil
 
@@ -94,7 +95,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if ended:
         print(f"  ended early: {ended['cause']} (safe sequence from {ended['safe_at']:.3f} s, "
               f"drive disabled at {ended['t']:.3f} s)")
-    for line in summary_lines(result.kpis):
+    for line in summary_lines(result.kpis, anomalies.of_result(result)):
         print(line)
     if report is not None:
         print(f"report: {report}")

@@ -128,8 +128,11 @@ def collect(out: Path, config: Config, case: str) -> Any:
                        units={k: UNITS[k] for k in (*sig, *baseline) if k in UNITS},
                        baseline=baseline)
     result.kpis = compute_kpis(result, k_P=config.rig.k_P)
+    # where the log skips samples of the loop's grid (an overrun, a lost message), test time
+    skips = np.flatnonzero(np.diff(logged) > 1.5 * T) if logged.size > 1 else np.zeros(0, int)
     result.kpis["samples"] = {"expected": round(config.run.duration / T),
-                              "logged": int(logged.size)}
+                              "logged": int(logged.size),
+                              "gaps": [float(logged[i] - t[0]) + T for i in skips[:50]]}
     result.kpis["log_bad_payloads"] = bad
     lat = sig.get("latency")
     if lat is not None and np.isfinite(lat).any():

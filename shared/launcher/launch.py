@@ -1012,6 +1012,7 @@ def _linger(launcher: Launcher, console: Any) -> None:
 def _outputs(launcher: Launcher, out: Path, config: Config, name: str, code: int, args: Any,
              dep: Deployment) -> int:
     """The report and the summary after a launch: the exit code."""
+    from rthm.results import anomalies
     from rthm.results.output import summary_lines, write_run
 
     launcher.phase = "writing the report"
@@ -1023,11 +1024,11 @@ def _outputs(launcher: Launcher, out: Path, config: Config, name: str, code: int
     _add_host_steal(launcher, result, config.run.duration)
     report = write_run(result, out, report=not args.no_report)
     launcher.report_name = report.name if report is not None else ""
-    launcher.verdict = summary_lines(result.kpis)
+    launcher.verdict = summary_lines(result.kpis, anomalies.of_result(result))
     launcher.phase = "ended"
     print(f"case {name} ({config.run.mode}, {config.run.duration:g} s) distributed on "
           f"{', '.join(dep.hosts)} -> {out}")
-    for line in summary_lines(result.kpis):
+    for line in summary_lines(result.kpis, anomalies.of_result(result)):
         print(line)
     if "latency" in result.kpis:
         lat = result.kpis["latency"]
@@ -1097,10 +1098,11 @@ def _report_incomplete(launcher: Launcher, out: Path, config: Config, name: str,
     result.kpis["ended"] = ended
     _add_host_steal(launcher, result, short.duration)
     path = write_run(result, out, report=report)
+    from rthm.results import anomalies
     from rthm.results.output import summary_lines
 
     launcher.report_name = path.name if path is not None else ""
-    launcher.verdict = summary_lines(result.kpis)
+    launcher.verdict = summary_lines(result.kpis, anomalies.of_result(result))
     launcher.say(f"incomplete run ({cause}, at t = {launcher.ended_at:.2f} s): report of the "
                  f"data up to then: {path or out}")
     return code

@@ -109,6 +109,7 @@ def check_out_dir(out: Path) -> None:
 MARK = ".rthm-run"
 #: What rthm writes into a run's folder: what ``--replace`` may remove, and nothing else
 OWN = ("config.toml", "timeseries.csv", "baseline.csv", "signals.json", "timeseries.mat",
+       "anomalies.json",
        "kpis.json", "report.html", "*.png", "sweep.csv", "sweep.md", "pivot.md", "log", "logs",
        "services", ".launch.lock", MARK)
 _LEGACY = "# resolved configuration of case"  # config.toml's first line, before MARK
@@ -312,6 +313,11 @@ def write_run(result: RunResult, out: Path, *, report: bool = True) -> Path | No
     (out / "kpis.json").write_text(
         json.dumps(_clean(result.kpis), indent=2, default=_json_default, allow_nan=False) + "\n"
     )
+    from rthm.results import anomalies
+
+    (out / "anomalies.json").write_text(json.dumps(
+        _clean(anomalies.of_result(result)), indent=2, default=_json_default,
+        allow_nan=False) + "\n")
     if not report:
         return None
     from rthm.results.report import write_report
@@ -319,8 +325,10 @@ def write_run(result: RunResult, out: Path, *, report: bool = True) -> Path | No
     return write_report(result, out)
 
 
-def summary_lines(kpis: dict[str, Any]) -> list[str]:
-    """The KPI lines a run prints at its end (``rthm run``, ``rthm launch``)."""
+def summary_lines(kpis: dict[str, Any],
+                  anomalies: list[dict[str, Any]] | None = None) -> list[str]:
+    """The KPI lines a run prints at its end (``rthm run``, ``rthm launch``): the verdict and
+    the ``anomalies`` (:mod:`rthm.results.anomalies`) first."""
     lines = []
 
     def add(label: str, value: Any, fmt: str = "{:.4g}", unit: str = "") -> None:
@@ -343,6 +351,8 @@ def summary_lines(kpis: dict[str, Any]) -> list[str]:
             lines.append(f"  {label:<34} {m['freq']:.3f} Hz (baseline "
                          f"{m['freq_baseline']:.3f} Hz){damping}, amplitude ratio {ratios}"
                          f"{', LIMIT CYCLE' if m['limit_cycle'] else ''}")
+    for found in anomalies or []:
+        lines.append(f"  {'anomaly':<34} {found['text']}")
     add("force MSE (12.1)", kpis.get("force_mse"), unit="N^2")
     add("force NRMSE", kpis.get("force_nrmse"))
     rths = kpis.get("rths") or {}

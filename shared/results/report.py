@@ -19,6 +19,7 @@ import numpy as np
 
 from rthm import __version__
 from rthm.blocks.kpis import lowpass, psd_peaks, welch_psd
+from rthm.results import anomalies
 from rthm.results.analysis import SUMMARY_FIELDS, analysis_figures, analysis_summary
 from rthm.results.figures import layout
 from rthm.runtime.result import RunResult
@@ -31,7 +32,7 @@ from matplotlib.figure import Figure
 __all__ = ["write_report"]
 
 #: Cut-off of the low-pass applied to the measured force before comparing it (12.1) [Hz].
-FORCE_CUTOFF = 10.0
+FORCE_CUTOFF = anomalies.FORCE_CUTOFF
 #: Plot at most about this many points per line; longer signals are decimated for drawing only.
 MAX_PLOT_POINTS = 20_000
 #: Highest frequency shown in the PSD [Hz] (the load cases reach 3 Hz).
@@ -42,6 +43,7 @@ body { font-family: system-ui, -apple-system, "Segoe UI", sans-serif; margin: 2e
        max-width: 1150px; color: #222; line-height: 1.4; padding: 0 1em; }
 h1 { font-size: 1.6em; margin-bottom: 0.2em; }
 h2 { border-bottom: 2px solid #ddd; padding-bottom: 0.2em; margin-top: 1.8em; }
+h3 { font-size: 1.05em; margin: 1.2em 0 0.3em 0; }
 .meta { color: #666; font-size: 0.9em; }
 table { border-collapse: collapse; margin: 0.8em 0; font-size: 0.92em; }
 th, td { border: 1px solid #ddd; padding: 0.3em 0.7em; text-align: left; vertical-align: top; }
@@ -119,14 +121,70 @@ def _flatten(data: Mapping[str, Any], prefix: str = "") -> Iterator[tuple[str, s
             yield name, _scalar_text(value)
 
 
+KPI_INFO: dict[str, tuple[str, str, str]] = {
+    # key (or the key before its first '.' or '['): group, unit, meaning
+    "force_mse": ("Force tracking", "N²", "mean square of force_ref − the measured force "
+                  "low-passed at 10 Hz (12.1)"),
+    "force_peak_error": ("Force tracking", "N", "largest |force error|"),
+    "force_nrmse": ("Force tracking", "-", "rms force error over the reference's range"),
+    "rths": ("Force tracking", "s / -", "RTHS benchmark criteria: J1 the measured force's "
+             "delay behind the reference (cross-correlation), J2 normalised rms error, J3 "
+             "normalised peak error"),
+    "x_P_nrmse": ("Against the numerical baseline", "-", "rms of x_P − baseline over the "
+                  "baseline's range"),
+    "x_N_nrmse": ("Against the numerical baseline", "-", "rms of x_N − baseline over the "
+                  "baseline's range"),
+    "psd_peak_ratios": ("Against the numerical baseline", "-", "x_P's PSD peak over the "
+                        "baseline's near each coupled mode (each at its own peak)"),
+    "psd_ratio_low_mode": ("Against the numerical baseline", "-", "PSD peak ratio, low mode"),
+    "psd_ratio_high_mode": ("Against the numerical baseline", "-",
+                            "PSD peak ratio, high (physical) mode"),
+    "coupled_frequencies": ("Against the numerical baseline", "Hz",
+                            "the coupled structure's mode frequencies"),
+    "x_P_psd_peaks": ("Against the numerical baseline", "Hz, m²/Hz", "x_P's spectral peaks"),
+    "baseline_psd_peaks": ("Against the numerical baseline", "Hz, m²/Hz",
+                           "the baseline's spectral peaks"),
+    "decay": ("Decay", "-", "log-decrement fit of the free decay (A.2)"),
+    "wire_tension_min": ("Rig", "N", "lowest wire tension (slack below 0)"),
+    "wire_tension_max": ("Rig", "N", "highest wire tension"),
+    "command_rate_max": ("Rig", "rad/s", "fastest rate of the motor command"),
+    "physical_state": ("Rig", "-", "where x_P comes from"),
+    "latency_mean": ("Loop", "s", "mean loop latency (round trip on the rig clock)"),
+    "age_mean": ("Loop", "s", "mean age of the force reference in use"),
+    "latency": ("Loop", "s", "loop latency percentiles, its maximum and when"),
+    "actuator_delay": ("Loop", "s", "the actuator's equivalent delay, measured online"),
+    "command_delay": ("Loop", "s", "sample → motor command"),
+    "samples": ("Loop", "-", "loop samples expected, logged, and gaps [s]"),
+    "host_steal": ("Host", "s", "CPU time the hypervisor took from the rig host"),
+    "log_bad_payloads": ("Loop", "-", "malformed messages in the log, per stream"),
+    "all_finite": ("Run", "-", "every signal finite"),
+    "ended": ("Run", "-", "the fault that ended the run early, and when [s]"),
+    "timing": ("Run", "s", "wall time of the run"),
+}
+KPI_GROUPS = ("Force tracking", "Against the numerical baseline", "Decay", "Loop", "Rig", "Host",
+              "Run", "Other")
+
+
 def _kpi_table(kpis: Mapping[str, Any]) -> str:
+    """The KPIs in groups, each row with its unit and meaning (KPI_INFO)."""
     if not kpis:
         return "<p>No KPIs were computed for this run.</p>"
-    rows = "".join(
-        f'<tr><td>{html.escape(k)}</td><td class="num">{html.escape(v)}</td></tr>'
-        for k, v in _flatten({k: v for k, v in kpis.items() if k != "validity"})
-    )  # the validity has its own table above
-    return f"<table><tr><th>KPI</th><th>value</th></tr>{rows}</table>"
+    groups: dict[str, list[str]] = {g: [] for g in KPI_GROUPS}
+    for key, value in _flatten({k: v for k, v in kpis.items() if k != "validity"}):
+        root = key.split(".", 1)[0].split("[", 1)[0]
+        group, unit, meaning = KPI_INFO.get(key, KPI_INFO.get(root, ("Other", "", "")))
+        first = key == root or not groups[group] or not groups[group][-1].startswith(
+            f"<tr data-root='{root}'")
+        groups[group].append(
+            f"<tr data-root='{html.escape(root)}'><td>{html.escape(key)}</td>"
+            f'<td class="num">{html.escape(value)}</td><td>{html.escape(unit)}</td>'
+            f"<td>{html.escape(meaning) if first else ''}</td></tr>")
+    parts = []
+    for group, rows in groups.items():
+        if rows:
+            parts.append(f"<h3>{html.escape(group)}</h3><table><tr><th>KPI</th><th>value</th>"
+                         "<th>unit</th><th>meaning</th></tr>" + "".join(rows) + "</table>")
+    return "".join(parts)
 
 
 def _summary_table(summary: Mapping[str, Any]) -> str:
@@ -251,28 +309,60 @@ def _timeseries_figure(result: RunResult, force_lp: np.ndarray | None, path: Pat
             _finish(ax, title="Force", ylabel=f"force [{_unit(result, 'force_ref', 'N')}]")
         for name, ax in zip(positions, panels, strict=False):
             color = "C0" if name == "x_P" else "C1"
+            # the numerical mass hangs metres below: drawn about its rest, the offset named
+            offset = 0.0
+            if name == "x_N":
+                first = base[name] if name in base and "t" in base else sig[name]
+                finite = np.asarray(first, dtype=float)[np.isfinite(first)]
+                offset = float(finite[0]) if finite.size else 0.0
             if name in sig:
-                _plot(ax, t, sig[name], label=f"{name} ({result.mode})", color=color)
+                _plot(ax, t, np.asarray(sig[name], float) - offset,
+                      label=f"{name} ({result.mode})", color=color)
             if name in base and "t" in base:
                 _plot(
                     ax,
                     base["t"],
-                    base[name],
+                    np.asarray(base[name], float) - offset,
                     label=f"{name} baseline",
                     color="k",
                     ls="--",
                     lw=1.0,
                     alpha=0.8,
                 )
-            mass = "physical" if name == "x_P" else "numerical"
-            _finish(
-                ax,
-                title=f"{name}: {mass} mass position",
-                ylabel=f"{name} [{_unit(result, name, 'm')}]",
-            )
+            unit = _unit(result, name, "m")
+            title = f"{name}: physical mass position" if name == "x_P" else \
+                f"x_N: numerical mass position about its rest ({offset:.3f} {unit})"
+            _finish(ax, title=title, ylabel=f"{name} − rest [{unit}]" if offset else
+                    f"{name} [{unit}]")
         axes[-1].set_xlabel("time [s]")
         fig.suptitle(f"{result.case} ({result.mode}): time series; dashed: numerical baseline")
         return _save(fig, path, suptitle=True)
+
+
+def _loop_figure(result: RunResult, path: Path) -> Path | None:
+    """The loop against time: latency (measured in a distributed run, modelled in MIL), the
+    reference age in use and the two
+    horizons [ms], latency spikes marked (rthm.results.anomalies)."""
+    sig = result.signals
+    if "latency" not in sig or not np.isfinite(sig["latency"]).any():
+        return None
+    t = np.asarray(sig["t"], dtype=float)
+    with _figure(1, height=3.6) as (fig, axes):
+        ax = axes[0]
+        for name, label, color in (("latency", "loop latency", "C3"),
+                                   ("age", "reference age in use", "C1"),
+                                   ("horizon", "horizon (local path)", "C0"),
+                                   ("horizon_sub", "horizon (substructure path)", "C2")):
+            if name in sig:
+                _plot(ax, t, 1e3 * np.asarray(sig[name], dtype=float), label=label,
+                      color=color, lw=0.9)
+        limit, spikes = anomalies.latency_spikes(t, np.asarray(sig["latency"], dtype=float))
+        if spikes:
+            ax.plot([s for s, _ in spikes], [1e3 * v for _, v in spikes], "v", color="C3",
+                    ms=6, label=f"latency spikes (> {1e3 * limit:.0f} ms)")
+        _finish(ax, title="Loop latency, reference age and horizons", ylabel="[ms]")
+        ax.set_xlabel("time [s]")
+        return _save(fig, path)
 
 
 def _force_error_figure(result: RunResult, force_lp: np.ndarray, path: Path) -> Path:
@@ -409,6 +499,31 @@ def _ended_html(kpis: Mapping[str, Any]) -> list[str]:
             "</p>"]
 
 
+def _anomalies_html(found: Sequence[Mapping[str, Any]], kpis: Mapping[str, Any]) -> list[str]:
+    """The anomalies with their times, right under the verdict (rthm.results.anomalies)."""
+    if not found:
+        checked = "loop-latency spikes, " if "latency" in kpis else ""
+        return [f'<p class="meta">No anomalies: no {checked}force-error spikes, lost samples '
+                "or early end.</p>"]
+    items = "".join(f"<li>{html.escape(a['text'])}</li>" for a in found)
+    return [f'<div class="verdict invalid"><strong>Anomalies</strong><ul>{items}</ul></div>']
+
+
+def _what_ran(result: RunResult, fs: float, duration: float) -> str:
+    """One line: the case, its mode, how long, where, and the horizon in use."""
+    cfg = result.config
+    pred = cfg.get("predictor", {}) if isinstance(cfg, Mapping) else {}
+    where = ("distributed over Zenoh, the loop latency measured on the rig clock"
+             if "samples" in result.kpis else "model in the loop (one process, virtual time)")
+    horizon = pred.get("horizon")
+    source = pred.get("horizon_source", "typed")
+    hz = f"; predictor horizon {1e3 * float(horizon):.1f} ms ({source})" \
+        if isinstance(horizon, int | float) else ""
+    return (f'<p class="meta">Case <strong>{html.escape(result.case)}</strong>, '
+            f"{html.escape(result.mode)} mode: {_number(duration)} s at {_number(fs)} Hz, "
+            f"{html.escape(where)}{html.escape(hz)}.</p>")
+
+
 def _validity_html(kpis: Mapping[str, Any]) -> list[str]:
     """The verdict of a hybrid run and its per-mode table (rthm.runtime.evaluate.validity)."""
     v = kpis.get("validity")
@@ -495,6 +610,11 @@ def write_report(result: RunResult, out_dir: Path) -> Path:
     psd = _psd_figure(result, fs, out / "psd.png")
     if psd is not None:
         figures.append((psd, "Welch PSD; markers: spectral peaks of the reference."))
+    loop = _loop_figure(result, out / "loop.png")
+    if loop is not None:
+        figures.append((loop, "The loop: round-trip latency, the age of the force "
+                              "reference in use and the predictor's horizons; triangles: "
+                              "latency spikes."))
 
     analysis_html: str
     try:
@@ -518,14 +638,18 @@ def write_report(result: RunResult, out_dir: Path) -> Path:
 
     n = t.size
     duration = float(t[-1] - t[0])
+    validity = _validity_html(result.kpis)
     title = f"{result.case} — {result.mode}"
     body = [
         f"<h1>{html.escape(title)}</h1>",
         f'<p class="meta">rthm {html.escape(__version__)} · {n} samples · '
         f"{_number(duration)} s at {_number(fs)} Hz · "
         f"{'with' if result.baseline else 'no'} baseline</p>",
+        _what_ran(result, fs, duration),
         *_ended_html(result.kpis),
-        *_validity_html(result.kpis),
+        *validity[:1],
+        *_anomalies_html(anomalies.of_result(result), result.kpis),
+        *validity[1:],
         "<h2>Key performance indicators</h2>",
         _kpi_table(result.kpis),
         "<h2>Results</h2>",

@@ -1,0 +1,115 @@
+"""What went wrong in a run, with its times: loop-latency spikes, force-error spikes, samples
+lost on the way to the log, and a fault that ended the run. The report and the terminal summary
+lead with these next to the validity verdict (a run can keep its modes and still have had a
+moment nobody should miss)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from rthm.blocks.kpis import lowpass
+from rthm.runtime.result import RunResult
+
+FORCE_CUTOFF = 10.0  # Hz: the measured force is low-passed before it is compared (12.1)
+LATENCY_FACTOR = 5.0  # a latency spike: above this many times the run's median …
+LATENCY_MARGIN = 0.010  # … and this far above it [s]
+FORCE_SIGMAS = 6.0  # a force-error spike: beyond this many robust σ of the force error …
+FORCE_FLOOR = 0.3  # … and beyond this [N]
+SHOWN = 5  # events listed by name; the rest counted
+
+
+def _events(t: np.ndarray, above: np.ndarray, value: np.ndarray) -> list[tuple[float, float]]:
+    """(start time, peak value) of each run of consecutive samples where ``above`` holds."""
+    if not above.any():
+        return []
+    edges = np.flatnonzero(np.diff(np.concatenate(([0], above.astype(np.int8), [0]))))
+    return [(float(t[a]), float(np.nanmax(value[a:b]))) for a, b in
+            zip(edges[::2], edges[1::2], strict=True)]
+
+
+def latency_spikes(t: np.ndarray, latency: np.ndarray) -> tuple[float, list[tuple[float, float]]]:
+    """The spike threshold [s] and the spikes (start time, peak latency [s])."""
+    ok = np.isfinite(latency)
+    if not ok.any():
+        return math.nan, []
+    median = float(np.median(latency[ok]))
+    limit = max(LATENCY_FACTOR * median, median + LATENCY_MARGIN)
+    return limit, _events(t, np.where(ok, latency, -np.inf) > limit, latency)
+
+
+def force_spikes(t: np.ndarray, error: np.ndarray) -> tuple[float, list[tuple[float, float]]]:
+    """The threshold [N] and the spikes of |force error| (start time, peak |error| [N])."""
+    ok = np.isfinite(error)
+    if not ok.any():
+        return math.nan, []
+    e = np.abs(error - np.median(error[ok]))
+    sigma = 1.4826 * float(np.median(e[ok]))  # robust σ: the MAD of a normal distribution
+    limit = max(FORCE_SIGMAS * sigma, FORCE_FLOOR)
+    return limit, _events(t, np.where(ok, e, -np.inf) > limit, np.abs(error))
+
+
+def find(signals: Mapping[str, np.ndarray], kpis: Mapping[str, Any],
+         force_error: np.ndarray | None) -> list[dict[str, Any]]:
+    """Each kind of anomaly the run had: ``{"kind", "count", "text", "times"}``, the most
+    serious first (a fault that ended the run, lost samples, latency, force)."""
+    found: list[dict[str, Any]] = []
+    t = np.asarray(signals["t"], dtype=float)
+    ended = kpis.get("ended")
+    if isinstance(ended, Mapping):
+        found.append({"kind": "ended", "count": 1, "times": [float(ended["t"])],
+                      "text": f"the run ended early at t = {float(ended['t']):.2f} s: "
+                              f"{ended['cause']}"})
+    samples = kpis.get("samples")
+    if isinstance(samples, Mapping):
+        lost = int(samples.get("expected", 0)) - int(samples.get("logged", 0))
+        gaps = [float(g) for g in samples.get("gaps", [])]
+        if lost > 0 or gaps:
+            where = "" if not gaps else " (gaps at t = " + ", ".join(
+                f"{g:.2f}" for g in gaps[:SHOWN]) + (" …" if len(gaps) > SHOWN else "") + " s)"
+            found.append({"kind": "samples", "count": max(lost, len(gaps)), "times": gaps,
+                          "text": f"{max(lost, 0)} of {samples.get('expected')} loop samples "
+                                  f"missing from the log (an overrun or a lost message){where}"})
+    if "latency" in signals:
+        limit, spikes = latency_spikes(t, np.asarray(signals["latency"], dtype=float))
+        if spikes:
+            listed = ", ".join(f"{1e3 * v:.0f} ms at {s:.1f} s" for s, v in spikes[:SHOWN])
+            found.append({"kind": "latency", "count": len(spikes),
+                          "times": [s for s, _ in spikes],
+                          "text": f"{len(spikes)} loop-latency spike(s) above "
+                                  f"{1e3 * limit:.0f} ms: {listed}"
+                                  + (" …" if len(spikes) > SHOWN else "")})
+    if force_error is not None:
+        limit, spikes = force_spikes(t, np.asarray(force_error, dtype=float))
+        if spikes:
+            listed = ", ".join(f"{v:.2f} N at {s:.1f} s" for s, v in spikes[:SHOWN])
+            found.append({"kind": "force", "count": len(spikes),
+                          "times": [s for s, _ in spikes],
+                          "text": f"{len(spikes)} force-error spike(s) beyond {limit:.2f} N: "
+                                  f"{listed}" + (" …" if len(spikes) > SHOWN else "")})
+    return found
+
+
+def force_error(result: RunResult) -> np.ndarray | None:
+    """force_ref − the measured force low-passed at :data:`FORCE_CUTOFF` (12.1), or None."""
+    sig = result.signals
+    if "force_ref" not in sig or "force_meas" not in sig:
+        return None
+    t = np.asarray(sig["t"], dtype=float)
+    steps = np.diff(t)
+    steps = steps[np.isfinite(steps) & (steps > 0)]
+    meas = np.asarray(sig["force_meas"], dtype=float)
+    if steps.size == 0 or not np.isfinite(meas).all():
+        return None
+    fs = 1.0 / float(np.median(steps))
+    lp = meas if fs / 2.0 <= FORCE_CUTOFF else np.asarray(
+        lowpass(meas, fs, cutoff=FORCE_CUTOFF, order=4), dtype=float)
+    return np.asarray(sig["force_ref"], dtype=float) - lp
+
+
+def of_result(result: RunResult) -> list[dict[str, Any]]:
+    """:func:`find` for a run."""
+    return find(result.signals, result.kpis, force_error(result))

@@ -1,0 +1,69 @@
+"""What a report and the terminal summary flag next to the verdict (rthm.results.anomalies),
+and the test-time origin an operator's start sets (the substructure's hold and t0)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rthm.cases import resolve
+from rthm.results import anomalies
+from rthm.results.output import summary_lines
+from rthm.runtime.loop import NumericalSubstructure
+
+
+def test_latency_spikes_are_found_with_their_times() -> None:
+    t = np.arange(0.0, 60.0, 0.004)
+    rng = np.random.default_rng(3)
+    latency = 0.003 + 0.0003 * rng.standard_normal(t.size)
+    for start, peak in ((12.0, 0.081), (40.0, 0.030)):
+        i = round(start / 0.004)
+        latency[i:i + 5] = peak
+    limit, spikes = anomalies.latency_spikes(t, latency)
+    assert 0.012 < limit < 0.016  # median + 10 ms beats 5 × median here
+    assert [round(s, 3) for s, _ in spikes] == [12.0, 40.0]
+    assert [v for _, v in spikes] == [0.081, 0.030]
+    # a latency that never leaves its noise has none
+    assert anomalies.latency_spikes(t, 0.003 + 0.0003 * rng.standard_normal(t.size))[1] == []
+
+
+def test_force_error_spikes_beyond_the_robust_spread() -> None:
+    t = np.arange(0.0, 20.0, 0.02)
+    error = 0.03 * np.sin(2 * np.pi * 0.5 * t)
+    error[500:503] = [0.4, -0.7, 0.2]
+    limit, spikes = anomalies.force_spikes(t, error)
+    assert limit == anomalies.FORCE_FLOOR  # 6 robust σ of a 0.03 N sine (0.19 N) is below
+    assert len(spikes) == 1 and spikes[0][0] == t[500] and spikes[0][1] == 0.7
+
+
+def test_find_orders_the_kinds_and_the_summary_prints_them() -> None:
+    t = np.arange(0.0, 10.0, 0.02)
+    latency = np.full(t.size, 0.003)
+    latency[100] = 0.2
+    kpis = {"samples": {"expected": 500, "logged": 497, "gaps": [3.0]},
+            "ended": {"cause": "E-STOP at the console", "t": 9.5}}
+    found = anomalies.find({"t": t, "latency": latency}, kpis, None)
+    assert [a["kind"] for a in found] == ["ended", "samples", "latency"]
+    assert "3 of 500 loop samples" in found[1]["text"] and "3.00" in found[1]["text"]
+    assert "200 ms at 2.0 s" in found[2]["text"]
+    lines = summary_lines({}, found)
+    assert len(lines) == 3 and all(line.strip().startswith("anomaly") for line in lines)
+    assert anomalies.find({"t": t}, {}, None) == []
+
+
+def test_the_substructure_holds_at_rest_before_the_start_and_counts_time_from_it() -> None:
+    _, config = resolve("hybrid_case1", ["run.duration=20"])
+    x_P0 = 0.244
+    late = NumericalSubstructure(config, x_P0=x_P0)
+    rest = late.x.copy()
+    for k in range(200):  # four seconds armed before the operator's start
+        out = late.hold(-4.0 + 0.02 * k, x_P0 + 1e-3 * np.sin(k))
+        assert out.force == out.force  # a force for the reference buffer, finite
+    assert np.array_equal(late.x, rest) and late.last_t is None  # not one step taken
+    on_time = NumericalSubstructure(config, x_P0=x_P0)
+    t0 = 123.46  # the start's t on the rig clock
+    for k in range(300):
+        x = x_P0 + 0.01 * np.sin(0.3 * k)
+        a = on_time.step(0.02 * k, x, 0.046)
+        b = late.step(t0 + 0.02 * k, x, 0.046, t0=t0)
+        assert abs(a.force - b.force) < 1e-9 and abs(a.t_model - b.t_model) < 1e-9
+        assert abs(a.F_ext - b.F_ext) < 1e-9
