@@ -69,7 +69,7 @@ def console(tmp_path: Path) -> Any:
     (tmp_path / "report.html").write_text("<h1>report</h1>")
     (tmp_path / "config.toml").write_text("secret = 1")
     fake = FakeLauncher()
-    c = Console(fake, host="127.0.0.1", port=0, out=tmp_path, token="t0ken")
+    c = Console(fake, host="127.0.0.1", port=0, out=tmp_path, token="t0ken-of-16-chars")
     c.start()
     yield c, fake
     c.close()
@@ -82,41 +82,41 @@ def test_the_api_needs_the_token_and_commands_need_it_in_a_header(console: Any) 
     assert code == 200 and "E-STOP" in page  # the page holds no data: it carries no secret
     assert call(base + "/api/state")[0] == 403
     assert call(base + "/api/state?token=wrong")[0] == 403
-    code, state = call(base + "/api/state?token=t0ken")
+    code, state = call(base + "/api/state?token=t0ken-of-16-chars")
     assert code == 200 and state["phase"] == "ready" and state["t"] is None  # NaN → null
     assert state["status"] == {"rig": {"state": "running"}}
     # a command with the token only in the address (a link, another site's form) is refused
-    assert call(base + "/api/estop?token=t0ken", method="POST")[0] == 403
+    assert call(base + "/api/estop?token=t0ken-of-16-chars", method="POST")[0] == 403
     assert fake.asked == []
-    code, answer = call(base + "/api/estop", method="POST", token="t0ken")
+    code, answer = call(base + "/api/estop", method="POST", token="t0ken-of-16-chars")
     assert code == 200 and answer["ok"] and fake.asked == [("estop", "console@127.0.0.1")]
-    code, answer = call(base + "/api/start", method="POST", token="t0ken")
+    code, answer = call(base + "/api/start", method="POST", token="t0ken-of-16-chars")
     assert code == 409 and not answer["ok"] and "not possible" in answer["message"]
-    assert call(base + "/api/launch-missiles", method="POST", token="t0ken")[0] == 404
+    assert call(base + "/api/launch-missiles", method="POST", token="t0ken-of-16-chars")[0] == 404
 
 
 def test_the_report_route_serves_report_files_only(console: Any) -> None:
     c, _ = console
     base = f"http://127.0.0.1:{c.port}/report/"
-    assert call(base + "report.html?token=t0ken") == (200, "<h1>report</h1>")
+    assert call(base + "report.html?token=t0ken-of-16-chars") == (200, "<h1>report</h1>")
     for name in ("config.toml", "..%2Fconfig.toml", "../report.html", ".rthm-run",
                  "missing.png"):
-        code, _ = call(base + name + "?token=t0ken")
+        code, _ = call(base + name + "?token=t0ken-of-16-chars")
         assert code == 404, name
     assert call(base + "report.html")[0] == 403
 
 
 def test_the_series_refuse_a_bad_cursor(console: Any) -> None:
     c, _ = console
-    code, body = call(f"http://127.0.0.1:{c.port}/api/series?since=x&token=t0ken")
+    code, body = call(f"http://127.0.0.1:{c.port}/api/series?since=x&token=t0ken-of-16-chars")
     assert code == 400 and "whole number" in body["error"]
-    code, body = call(f"http://127.0.0.1:{c.port}/api/series?since=0&token=t0ken")
+    code, body = call(f"http://127.0.0.1:{c.port}/api/series?since=0&token=t0ken-of-16-chars")
     assert code == 200 and body["points"] == [] and body["columns"][:2] == ["seq", "t"]
 
 
 @pytest.mark.parametrize(("text", "expected"), [
     ("8471", ("127.0.0.1", 8471)), ("0.0.0.0:9000", ("0.0.0.0", 9000)),
-    ("[::1]:8000", ("::1", 8000)), ("localhost", ("localhost", 8470)),
+    ("[::1]:8000", ("::1", 8000)), ("localhost", ("localhost", 8470)), ("::1", ("::1", 8470)),
 ])
 def test_console_addresses(text: str, expected: tuple[str, int]) -> None:
     assert parse_address(text) == expected
@@ -289,3 +289,52 @@ def test_reports_open_with_their_verdict_in_a_browser(tmp_path: Path) -> None:
         driver.save_screenshot(str(ARTIFACTS / "report_hybrid_case2.png"))
     finally:
         driver.quit()
+
+
+@pytest.mark.zenoh
+def test_a_watched_auto_start_run_ends_with_its_verdict_and_report(tmp_path: Path) -> None:
+    """``--console --auto-start``: the launcher's own timeline, the page watching; at the end
+    the console shows the verdict and links the report, whose verdict is above the fold (the
+    screenshots of a distributed run's report are artifacts)."""
+    from test_distributed import RTHM, deployment, free_port
+
+    driver = browser(tmp_path)
+    out = tmp_path / "run"
+    err_path = tmp_path / "launch.err"
+    with err_path.open("w") as err:
+        proc = subprocess.Popen(
+            [*RTHM, "launch", str(deployment(tmp_path, free_port())), "--case", "hybrid_case1",
+             "--duration", "15", "--startup", "30", "--out", str(out), "--console",
+             "127.0.0.1:0", "--auto-start"], stdout=subprocess.PIPE, stderr=err, text=True)
+    try:
+        url = wait_for("the console's address", lambda: next(
+            (w for line in err_path.read_text().splitlines() if "operator console at" in line
+             for w in line.split() if w.startswith("http://")), None), 30)
+        driver.get(url)
+        body = driver.find_element("tag name", "body")
+        wait_for("the running test", lambda: body.get_attribute("data-phase") == "running", 40)
+        assert not driver.find_element("id", "arm").is_enabled()  # the launcher's timeline
+        link = wait_for("the report link", lambda: driver.find_element(
+            "id", "report-link").get_attribute("href") if driver.find_element(
+            "id", "report-box").is_displayed() else None, 90)
+        verdict = driver.find_element("id", "verdict")
+        assert verdict.is_displayed() and "verdict" in verdict.text
+        ARTIFACTS.mkdir(parents=True, exist_ok=True)
+        driver.save_screenshot(str(ARTIFACTS / "console_verdict.png"))
+        driver.get(link)
+        assert driver.find_element("css selector", ".verdict").text.strip()
+        assert above_the_fold(driver, ".verdict")
+        assert "distributed over Zenoh" in driver.find_element("tag name", "body").text
+        driver.save_screenshot(str(ARTIFACTS / "report_launch.png"))
+        driver.back()
+        wait_for("the Close button", lambda: driver.find_element("id", "close").is_displayed(),
+                 10)
+        driver.find_element("id", "close").click()
+        proc.wait(30)
+    finally:
+        driver.quit()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err_path.read_text()
+    assert (out / "loop.png").is_file() and (out / "anomalies.json").is_file()

@@ -31,16 +31,30 @@ def model_times(force_ref: dict[str, np.ndarray] | None,
     return np.where(same, t_ref + h[idx], np.nan)
 
 
-def test_start(streams: dict[str, dict[str, np.ndarray]]) -> float:
+def test_start(streams: dict[str, dict[str, np.ndarray]], run: str = "") -> float:
     """The rig time the test began at: the ``t`` of the orchestrating launcher's first start
-    in the log (0 when the log holds none). An operator at the console starts the test when
-    ready, so its time 0 is there, not at the rig clock's 0."""
+    in the log, of run ``run`` when given (the logger keeps the starts the services refused,
+    too); 0 when the log holds none. An operator at the console starts the test when ready,
+    so its time 0 is there, not at the rig clock's 0."""
     control = streams.get("control")
     if control is None or not control["t"].size:
         return 0.0
     ours = (control["command"] == "start") & np.char.startswith(
         control["source"].astype(str), "orchestrator@")
+    if run:
+        ours &= control["run"].astype(str) == run
     return float(np.min(control["t"][ours])) if ours.any() else 0.0
+
+
+def _run_id(out: Path) -> str:
+    """The run id the orchestrating launcher wrote beside the epoch ("" if none)."""
+    import json
+
+    try:
+        run = json.loads((out / "services" / "epoch.json").read_text()).get("run", "")
+    except (OSError, ValueError, AttributeError):
+        return ""
+    return run if isinstance(run, str) else ""
 
 
 def collect(out: Path, config: Config, case: str) -> Any:
@@ -57,7 +71,7 @@ def collect(out: Path, config: Config, case: str) -> Any:
     T = config.loop.period
     if "predicted" not in streams or "motor_cmd" not in streams:
         raise ConfigError("the log holds no loop data (predicted/motor_cmd missing)")
-    t0 = test_start(streams)
+    t0 = test_start(streams, _run_id(out))
     tp = streams["predicted"]["t"]
     logged = np.unique(tp[(tp >= t0 - 1e-9) & (tp < t0 + config.run.duration - 1e-9)])
     # the loop's grid, whole: a sample lost on the way to the log (a dropped message, a

@@ -28,6 +28,7 @@ import json
 import logging
 import math
 import secrets
+import socket
 import threading
 import time
 from collections import deque
@@ -45,7 +46,7 @@ log = logging.getLogger("rthm.console")
 
 SAMPLE_RATE = 50.0  # Hz: points a second in the live plots
 KEEP = 60.0  # s of points kept for a page that opens late
-STATUS_EVERY = 1.0  # s between the status queries of the services
+STATUS_EVERY = 2.0  # s between the status queries of the services
 COMMANDS = ("arm", "start", "stop", "estop")
 REPORT_FILES = (".html", ".png", ".json", ".csv")  # what /report/ serves from the run folder
 
@@ -62,6 +63,8 @@ class Operated(Protocol):
 
 def parse_address(text: str) -> tuple[str, int]:
     """``PORT``, ``HOST:PORT`` or ``HOST`` (port 8470) → (host, port); ConfigError otherwise."""
+    if text.count(":") > 1 and not text.startswith("["):  # a bare IPv6 address
+        return text, 8470
     host, sep, port = text.rpartition(":")
     if not sep:
         host, port = (text, "8470") if not text.isdigit() else ("127.0.0.1", text)
@@ -160,6 +163,9 @@ class Console:
         self.token = token or secrets.token_urlsafe(16)
         self.sampler: Sampler | None = None
         self.closed = threading.Event()  # the page's Close button, after the run
+        self.last_poll = time.monotonic()  # a page asked for the state (the armed dead man)
+        if token is not None and len(token) < 16:
+            raise ConfigError("--console-token must be at least 16 characters")
         self.status: dict[str, dict[str, Any]] = {}
         self._status_at = -math.inf
         self._status_lock = threading.Lock()
@@ -168,6 +174,7 @@ class Console:
 
         class Handler(http.server.BaseHTTPRequestHandler):
             server_version = "rthm-console"
+            timeout = 10  # s: an idle connection does not hold a thread for ever
 
             def log_message(self, format: str, *args: Any) -> None:
                 log.debug("%s %s", self.address_string(), format % args)
@@ -178,8 +185,13 @@ class Console:
             def do_POST(self) -> None:
                 console._post(self)
 
+        server_class = http.server.ThreadingHTTPServer
+        if ":" in host:  # IPv6
+            class Server6(http.server.ThreadingHTTPServer):
+                address_family = socket.AF_INET6
+            server_class = Server6
         try:
-            self.server = http.server.ThreadingHTTPServer((host, port), Handler)
+            self.server = server_class((host, port), Handler)
         except OSError as exc:
             raise ConfigError(f"the console cannot listen on {host}:{port}: {exc.strerror} "
                               "(another console or program has it: --console HOST:PORT)"
@@ -224,6 +236,7 @@ class Console:
             handler.send_header("Content-Length", str(len(body)))
             handler.send_header("Cache-Control", "no-store")
             handler.send_header("X-Content-Type-Options", "nosniff")
+            handler.send_header("Referrer-Policy", "no-referrer")
             handler.end_headers()
             handler.wfile.write(body)
         except OSError:  # the browser went away
@@ -290,6 +303,7 @@ class Console:
 
     def state(self) -> dict[str, Any]:
         now = time.monotonic()
+        self.last_poll = now
         if now - self._status_at >= STATUS_EVERY and self._status_lock.acquire(blocking=False):
             try:  # one page's request asks the services; the others take the last answers
                 self._status_at = now

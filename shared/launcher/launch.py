@@ -68,6 +68,10 @@ of the rig host set up in the first 2 s (arm at rig time -1 s), then the loop ru
 before the start; hardware adds its answer timeouts (:meth:`Launcher.preroll`)."""
 ARM_AT = -1.0  # rig time of the arm [s]
 ARM_SETTLE = 1.0  # s an operator's arm holds the initial tension before a start is taken
+DRAIN_EVERY = 0.01  # s between the reads of the launcher's stream channels
+AUTO_LINGER = 60.0  # s an --auto-start console stays up after the run while a page watches
+WATCHED = 5.0  # s since a page's last poll for it to count as watching
+DEAD_MAN = 15.0  # s an armed rig waits for Start with no console page polling before it stops
 
 
 def service_file(
@@ -231,6 +235,8 @@ class Launcher:
         self._control_pub: Any = None
         self._control_lock = threading.Lock()
         self.stopped_session = False
+        self.t_end = math.nan  # test time the test ended at (the stop or e-stop)
+        self.epoch = math.inf  # the rig clock's epoch, once chosen (_orchestrate)
 
     # -- processes -------------------------------------------------------------------------
     def _spawn(self, members: tuple[str, ...], paths: list[Path]) -> None:
@@ -322,6 +328,18 @@ class Launcher:
         elif self.orchestrator_seen.is_set():
             self.orchestrator_gone.set()
 
+    def _drain(self, subs: dict[str, Any], done: threading.Event) -> None:
+        """The launcher's streams, read off their Zenoh channels (:meth:`_on_stream` each)."""
+        while not done.wait(DRAIN_EVERY):
+            for sub in subs.values():
+                try:
+                    sample = sub.try_recv()
+                    while sample is not None:
+                        self._on_stream(sample)
+                        sample = sub.try_recv()
+                except Exception:  # the session closing under us
+                    return
+
     def _on_stream(self, sample: Any) -> None:
         key = str(sample.key_expr)
         try:
@@ -350,7 +368,9 @@ class Launcher:
 
     # -- the console's side ----------------------------------------------------------------
     def test_time(self) -> float:
-        """s since the start (rig time before it)."""
+        """s since the start (rig time before it); after the test, the time it ended at."""
+        if math.isfinite(self.t_end):
+            return self.t_end
         t = self.rig_time()
         return t - self.t0 if self.t0 < math.inf else t
 
@@ -396,8 +416,14 @@ class Launcher:
         …" when it cannot be taken now. An E-STOP is sent at once, whatever the phase."""
         if command == "estop":
             t = self.rig_time() if self.epoch < math.inf else -1e6
-            if self._control_pub is not None:
-                self._control(self._control_pub, "estop", max(t, -1e6))
+            with self._control_lock:
+                publisher = self._control_pub
+            if publisher is None:
+                return "refused: no test is running here any more (nothing to stop)"
+            try:
+                self._control(publisher, "estop", max(t, -1e6))
+            except Exception as exc:  # the session closing under the request
+                return f"refused: the E-STOP could not be sent ({exc})"
             if self.console_estop is None:
                 self.console_estop = f"{who} at t = {self.test_time():.2f} s" \
                     if self.epoch < math.inf else who
@@ -463,7 +489,9 @@ class Launcher:
             reason = str(status_of(self.session, self.dep.rig, "actuation").get("reason", "?"))
         except TimeoutError:
             pass
-        return f"actuation went to its safe state at t = {cmd['t']:.2f} s ({reason})"
+        return (f"actuation went to its safe state at t = {cmd['t'] - self.t0:.2f} s "
+                f"({reason})" if self.t0 < math.inf else
+                f"actuation went to its safe state at rig time {cmd['t']:.2f} s ({reason})")
 
     def _print_status(self, t: float, duration: float) -> None:
         """The status line on a terminal; a plain line every PLAIN_EVERY seconds elsewhere (a
@@ -502,11 +530,20 @@ class Launcher:
                 f"rthm/{self.dep.rig}/{messages.HEALTH_PREFIX}/*", self._on_liveliness,
                 history=True,
             )
-            # only the streams the launcher reads: on the orchestrator this session is the
-            # router, and every Python callback here holds up the routing of that message
-            stream_subs = [session.declare_subscriber(messages.STREAMS[s].key(self.dep.rig),
-                                                      self._on_stream)
-                           for s in ("latency", "motor_cmd", "control", "actuator")]
+            # only the streams the launcher reads, and no Python callback for them: on the
+            # orchestrator this session is the router, and a callback holds up the routing of
+            # its message while it waits for the GIL (which the console's threads share). The
+            # newest of each stream waits in a Zenoh ring (every control command in a queue)
+            # for one thread that reads them every DRAIN_EVERY seconds.
+            stream_subs = {s: session.declare_subscriber(
+                messages.STREAMS[s].key(self.dep.rig),
+                zenoh.handlers.FifoChannel(256) if s == "control"
+                else zenoh.handlers.RingChannel(1))
+                for s in ("latency", "motor_cmd", "control", "actuator")}
+            draining = threading.Event()
+            drainer = threading.Thread(target=self._drain, args=(stream_subs, draining),
+                                       name="launcher-streams", daemon=True)
+            drainer.start()
             control = session.declare_publisher(
                 messages.STREAMS["control"].key(self.dep.rig),
                 congestion_control=zenoh.CongestionControl.BLOCK, express=True,
@@ -607,14 +644,17 @@ class Launcher:
                 if self.status_line:
                     sys.stderr.write("\n")
                 self.stopped_session = True
-                self._control_pub = None
+                with self._control_lock:
+                    self._control_pub = None
                 if self.console is not None:
                     self.console.detach()
                 if orchestrator_sub is not None:
                     orchestrator_sub.undeclare()
                 self._token.undeclare()
                 token_sub.undeclare()
-                for sub in stream_subs:
+                draining.set()
+                drainer.join(timeout=1.0)
+                for sub in stream_subs.values():
                     sub.undeclare()
                 control.undeclare()
         return code
@@ -759,6 +799,7 @@ class Launcher:
             self._print_status(clock() - t0, duration)
             time.sleep(0.1 if self.console is None else 0.05)
         self._control(control, "estop" if problem else "stop", clock())
+        self.t_end = min(clock() - t0, duration)
         self.phase = "stopping"
         if problem:
             self.problem, self.ended_at = problem, clock() - t0
@@ -812,6 +853,10 @@ class Launcher:
                 problem = self._dead() or self._console_stop()
                 if problem is None and command == "start":
                     problem = self._went_safe()
+                    quiet = time.monotonic() - self.console.last_poll if self.console else 0.0
+                    if problem is None and quiet > DEAD_MAN:
+                        problem = (f"no console has watched the armed rig for {quiet:.0f} s "
+                                   "(the page closed?): disarmed")
                 if problem:
                     return problem
                 if self.requests and self.requests[0] == command:
@@ -831,6 +876,8 @@ class Launcher:
                 self.say(f"armed at rig time {t:.2f} s: the drive holds the initial tension; "
                          f"Start at the console begins the test (after {ARM_SETTLE:g} s)")
             else:
+                period = self.config.loop.period
+                t = math.floor(t / period + 1e-9) * period  # on the loop's sample grid
                 self.t0 = t
                 self._control(control, "start", t)
                 self.say(f"started by the operator at rig time {t:.2f} s (test time 0)")
@@ -995,13 +1042,21 @@ def _open_console(launcher: Launcher, args: Any, out: Path) -> Any:
 
 def _linger(launcher: Launcher, console: Any) -> None:
     """After the run: an operator's console stays up with the verdict and the report until
-    its Close button or a signal; an --auto-start one closes with the launcher."""
+    its Close button or a signal; an --auto-start one while a page watches it (a poll in the
+    last :data:`WATCHED` s), for :data:`AUTO_LINGER` s at most."""
+    launcher.phase = "ended"
     try:
         if launcher.operator:
-            launcher.phase = "ended"
             launcher.say("the run has ended: the console shows its report until you press "
                          "Close there (or Ctrl-C here)")
             while not console.closed.wait(0.2):
+                pass
+        elif time.monotonic() - console.last_poll < WATCHED:
+            launcher.say(f"the run has ended: the console shows its report for up to "
+                         f"{AUTO_LINGER:g} s while a page watches it (Close there ends it)")
+            until = time.monotonic() + AUTO_LINGER
+            while time.monotonic() < until and not console.closed.wait(0.2) and \
+                    time.monotonic() - console.last_poll < WATCHED:
                 pass
     except KeyboardInterrupt:
         pass
@@ -1016,7 +1071,7 @@ def _outputs(launcher: Launcher, out: Path, config: Config, name: str, code: int
     from rthm.results.output import summary_lines, write_run
 
     launcher.phase = "writing the report"
-    if code != 0 or launcher.early_stop is not None:
+    if code != 0 or (launcher.early_stop is not None and launcher.t0 < math.inf):
         code = _report_incomplete(launcher, out, config, name, code, report=not args.no_report)
         launcher.phase = "ended"
         return code
@@ -1083,7 +1138,7 @@ def _report_incomplete(launcher: Launcher, out: Path, config: Config, name: str,
     cause and the rig time it ended at). ``code`` is returned whatever happens here."""
     from rthm.results.output import write_run
 
-    cause = launcher.problem or launcher.early_stop
+    cause = launcher.problem or (launcher.early_stop if launcher.t0 < math.inf else None)
     if cause is None:
         return code  # it never started: there is nothing to report
     ended = {"cause": cause, "t": launcher.ended_at}
@@ -1097,7 +1152,12 @@ def _report_incomplete(launcher: Launcher, out: Path, config: Config, name: str,
         return code
     result.kpis["ended"] = ended
     _add_host_steal(launcher, result, short.duration)
-    path = write_run(result, out, report=report)
+    try:
+        path = write_run(result, out, report=report)
+    except (ValueError, OSError) as exc:
+        launcher.say(f"incomplete run ({cause}, at t = {launcher.ended_at:.2f} s); its report "
+                     f"could not be written ({exc})")
+        return code
     from rthm.results import anomalies
     from rthm.results.output import summary_lines
 

@@ -70,9 +70,12 @@ def find(signals: Mapping[str, np.ndarray], kpis: Mapping[str, Any],
         if lost > 0 or gaps:
             where = "" if not gaps else " (gaps at t = " + ", ".join(
                 f"{g:.2f}" for g in gaps[:SHOWN]) + (" …" if len(gaps) > SHOWN else "") + " s)"
+            text = (f"{lost} of {samples.get('expected')} loop samples missing from the log "
+                    f"(an overrun or a lost message){where}" if lost > 0 else
+                    f"{len(gaps)} gap(s) in the logged loop samples (an overrun or a lost "
+                    f"message){where}")
             found.append({"kind": "samples", "count": max(lost, len(gaps)), "times": gaps,
-                          "text": f"{max(lost, 0)} of {samples.get('expected')} loop samples "
-                                  f"missing from the log (an overrun or a lost message){where}"})
+                          "text": text})
     if "latency" in signals:
         limit, spikes = latency_spikes(t, np.asarray(signals["latency"], dtype=float))
         if spikes:
@@ -102,8 +105,8 @@ def force_error(result: RunResult) -> np.ndarray | None:
     steps = np.diff(t)
     steps = steps[np.isfinite(steps) & (steps > 0)]
     meas = np.asarray(sig["force_meas"], dtype=float)
-    if steps.size == 0 or not np.isfinite(meas).all():
-        return None
+    if steps.size == 0 or meas.size < 16 or not np.isfinite(meas).all():
+        return None  # the low-pass needs 16 samples; a gap would smear it
     fs = 1.0 / float(np.median(steps))
     lp = meas if fs / 2.0 <= FORCE_CUTOFF else np.asarray(
         lowpass(meas, fs, cutoff=FORCE_CUTOFF, order=4), dtype=float)

@@ -251,7 +251,7 @@ def _sample_rate(t: np.ndarray) -> float:
 
 def _lowpassed(x: np.ndarray, fs: float) -> np.ndarray:
     """Measured force low-passed at 10 Hz (12.1); unchanged if the Nyquist rate is lower."""
-    if fs / 2.0 <= FORCE_CUTOFF:
+    if fs / 2.0 <= FORCE_CUTOFF or x.size < 16:  # the filter needs 16 samples
         return x
     return np.asarray(lowpass(x, fs, cutoff=FORCE_CUTOFF, order=4), dtype=float)
 
@@ -312,9 +312,12 @@ def _timeseries_figure(result: RunResult, force_lp: np.ndarray | None, path: Pat
             # the numerical mass hangs metres below: drawn about its rest, the offset named
             offset = 0.0
             if name == "x_N":
-                first = base[name] if name in base and "t" in base else sig[name]
-                finite = np.asarray(first, dtype=float)[np.isfinite(first)]
-                offset = float(finite[0]) if finite.size else 0.0
+                for first in (base.get(name), sig.get(name)):
+                    finite = np.asarray(first if first is not None else [], dtype=float)
+                    finite = finite[np.isfinite(finite)]
+                    if finite.size:
+                        offset = float(finite[0])
+                        break
             if name in sig:
                 _plot(ax, t, np.asarray(sig[name], float) - offset,
                       label=f"{name} ({result.mode})", color=color)

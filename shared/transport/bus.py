@@ -421,7 +421,8 @@ class Service:
                 log.warning("%s: refused %s from %s for run %r (this is run %r)", self.name,
                             command, source, msg["run"], self.settings.run)
                 continue
-            if command == "start" and self.start_t is None:
+            if command == "start" and self.start_t is None and source.startswith(
+                    "orchestrator@"):
                 self.start_t = float(msg["t"])
             if command in ("stop", "estop"):
                 self.stopped_by = source
