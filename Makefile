@@ -11,7 +11,9 @@ BIN := $(VENV)/bin
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	# setuptools says "Editable installation" for every package-dir layout like ours (rthm in
+	# shared/): information only, silenced so that the first make prints only what matters
+	PYTHONWARNINGS="ignore:Editable installation" $(BIN)/python -m pip install --quiet -e '.[dev]'
 	touch $@
 
 demo: $(BIN)/.installed
@@ -49,11 +51,12 @@ test: $(BIN)/.installed
 
 # the wall-clock benchmarks: the MIL runner's speed, the injected-delay figures across
 # separate distributed runs and the actuator-delay estimate against the emulator's truth at
-# each baud rate and dead time, with their targets (about 7 minutes)
+# each baud rate and dead time, and the console's cost to the loop, with their targets
+# (about 12 minutes)
 bench: $(BIN)/.installed
 	$(BIN)/rthm bench mil
 	$(BIN)/python -m pytest -q -s -m bench tests/test_delay_injection.py \
-	  tests/test_actuator_delay.py; rc=$$?; \
+	  tests/test_actuator_delay.py tests/test_console.py; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no bench tests: treating as a failure"; exit 1; fi; \
 	exit $$rc
 

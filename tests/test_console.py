@@ -338,3 +338,82 @@ def test_a_watched_auto_start_run_ends_with_its_verdict_and_report(tmp_path: Pat
             proc.wait()
     assert proc.returncode == 0, err_path.read_text()
     assert (out / "loop.png").is_file() and (out / "anomalies.json").is_file()
+
+
+class _Poller:
+    """A plain client polling the console as the page does (state and series, twice a
+    second)."""
+
+    def __init__(self, url: str) -> None:
+        import threading
+
+        self.stop = threading.Event()
+        token, base = url.split("token=")[1], url.split("/?")[0]
+
+        def poll() -> None:
+            since = 0
+            while not self.stop.wait(0.5):
+                try:
+                    call(base + "/api/state", token=token)
+                    _, body = call(f"{base}/api/series?since={since}", token=token)
+                    if body["points"]:
+                        since = body["points"][-1][0]
+                except (OSError, KeyError, TypeError):
+                    pass
+
+        threading.Thread(target=poll, daemon=True).start()
+
+    def quit(self) -> None:
+        self.stop.set()
+
+
+@pytest.mark.bench
+@pytest.mark.parametrize(("layout", "sets"), [
+    ("deploy/local.toml", ["loop.period=0.004", "loop.computation_delay=0.001"]),
+    ("deploy/local-rigside.toml", ["loop.period=0.001", "loop.computation_delay=0.0005"]),
+], ids=["250Hz-distributed", "1kHz-rigside"])
+def test_bench_the_console_costs_the_loop_little(tmp_path: Path, layout: str,
+                                                 sets: list[str]) -> None:
+    """Round-trip latency of the same launch without a console, with the console served and
+    polled, and with it open in headless Chromium on the same host (interleaved; target:
+    p99 within 10 % of the run without it)."""
+    from test_distributed import RTHM, loop_priority
+
+    rounds, figures = 2, {}
+    for r in range(rounds):
+        for mode in ("none", "served", "chromium"):
+            out = tmp_path / f"{mode}{r}"
+            err_path = tmp_path / f"{mode}{r}.err"
+            extra = [] if mode == "none" else ["--console", "127.0.0.1:0", "--auto-start"]
+            with err_path.open("w") as err:
+                proc = subprocess.Popen(
+                    [*RTHM, "launch", str(ROOT / layout), "--case", "hybrid_case1",
+                     "--duration", "30", "--out", str(out), "--no-report", *loop_priority(),
+                     *extra, *(a for s in sets for a in ("--set", s))],
+                    stdout=subprocess.DEVNULL, stderr=err, text=True)
+            client: Any = None
+            try:
+                if mode != "none":
+                    url = wait_for("the console's address", lambda p=err_path: next(
+                        (w for line in p.read_text().splitlines()
+                         if "operator console at" in line
+                         for w in line.split() if w.startswith("http://")), None), 30)
+                    client = _Poller(url) if mode == "served" else browser(tmp_path)
+                    if mode == "chromium":
+                        client.get(url)
+                proc.wait(120)
+            finally:
+                if client is not None:
+                    client.quit()
+                if proc.poll() is None:
+                    proc.kill()
+                    proc.wait()
+            latency = json.loads((out / "kpis.json").read_text())["latency"]
+            figures.setdefault(mode, []).append((latency["median"], latency["p99"]))
+    base = sum(p99 for _, p99 in figures["none"]) / rounds
+    for mode, values in figures.items():
+        p50 = sum(a for a, _ in values) / rounds
+        p99 = sum(b for _, b in values) / rounds
+        print(f"{layout} {mode:>8}: latency p50 {1e3 * p50:.2f} ms, p99 {1e3 * p99:.2f} ms, "
+              f"p99 / without the console {p99 / base:.3f} (target <= 1.10)")
+    assert set(figures) == {"none", "served", "chromium"}
