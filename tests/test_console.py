@@ -170,6 +170,19 @@ def wait_for(what: str, check: Any, timeout: float) -> Any:
     raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
 
 
+def text_of(driver: Any, element_id: str) -> str:
+    """An element's text, read in one script: the page rebuilds its status every poll, so a
+    reference found a moment ago may be gone (selenium's stale element)."""
+    return str(driver.execute_script(
+        "const e = document.getElementById(arguments[0]); return e ? e.textContent : '';",
+        element_id))
+
+
+def data_of(driver: Any, name: str) -> str:
+    """``document.body.dataset[name]`` ('' if unset)."""
+    return str(driver.execute_script("return document.body.dataset[arguments[0]] || '';", name))
+
+
 def above_the_fold(driver: Any, selector: str) -> bool:
     return bool(driver.execute_script(
         "const e = document.querySelector(arguments[0]);"
@@ -194,6 +207,7 @@ def first_safe_command_ns(out: Path) -> int:
 
 
 @pytest.mark.zenoh
+@pytest.mark.alone  # a browser beside other launches takes the CPU their loops judge by
 def test_the_console_runs_a_test_from_the_browser(tmp_path: Path) -> None:
     from test_distributed import RTHM, deployment, free_port
 
@@ -210,29 +224,29 @@ def test_the_console_runs_a_test_from_the_browser(tmp_path: Path) -> None:
             (w for line in err_path.read_text().splitlines() if "operator console at" in line
              for w in line.split() if w.startswith("http://")), None), 30)
         driver.get(url)
-        body = driver.find_element("tag name", "body")
-        wait_for("six services alive and the Arm button", lambda: body.get_attribute(
-            "data-alive") == "6" and driver.find_element("id", "arm").is_enabled(), 40)
-        rows = driver.find_elements("css selector", "#services tr[data-service]")
-        assert sorted(r.get_attribute("data-service") for r in rows) == sorted(
-            ["rig", "sensing", "estimation", "substructure", "actuation", "logger"])
-        assert all(r.get_attribute("data-alive") == "yes" for r in rows)
+        wait_for("six services alive and the Arm button", lambda: data_of(
+            driver, "alive") == "6" and driver.find_element("id", "arm").is_enabled(), 40)
+        rows = driver.execute_script(
+            "return [...document.querySelectorAll('#services tr[data-service]')]"
+            ".map(r => [r.dataset.service, r.dataset.alive]);")
+        assert sorted(rows) == sorted([name, "yes"] for name in (
+            "rig", "sensing", "estimation", "substructure", "actuation", "logger"))
         assert not driver.find_element("id", "start").is_enabled()  # not before the arm
 
         def points() -> int:
-            return int(body.get_attribute("data-points") or 0)
+            return int(data_of(driver, "points") or 0)
 
         before = wait_for("the first live points", points, 10)
         wait_for("the plots to advance", lambda: points() > before + 20, 10)
 
         driver.find_element("id", "arm").click()
-        wait_for("the armed actuation", lambda: driver.find_element(
-            "id", "actuation-state").text == "armed", 10)
+        wait_for("the armed actuation", lambda: text_of(
+            driver, "actuation-state") == "armed", 10)
         wait_for("the Start button", lambda: driver.find_element("id", "start").is_enabled(),
                  10)
         driver.find_element("id", "start").click()
-        wait_for("the running test", lambda: body.get_attribute("data-phase") == "running"
-                 and driver.find_element("id", "actuation-state").text == "running", 10)
+        wait_for("the running test", lambda: data_of(driver, "phase") == "running"
+                 and text_of(driver, "actuation-state") == "running", 10)
         running = points()
         wait_for("the plots to advance while running", lambda: points() > running + 100, 15)
         ARTIFACTS.mkdir(parents=True, exist_ok=True)
@@ -240,8 +254,8 @@ def test_the_console_runs_a_test_from_the_browser(tmp_path: Path) -> None:
 
         driver.find_element("id", "estop").click()
         clicked_ms = driver.execute_script("return window.rthmEstopAt;")
-        wait_for("the safe state on the page", lambda: driver.find_element(
-            "id", "actuation-state").text == "safe", 10)
+        wait_for("the safe state on the page", lambda: text_of(
+            driver, "actuation-state") == "safe", 10)
         link = wait_for("the report link", lambda: driver.find_element(
             "id", "report-link").get_attribute("href") if driver.find_element(
             "id", "report-box").is_displayed() else None, 90)
@@ -292,6 +306,7 @@ def test_reports_open_with_their_verdict_in_a_browser(tmp_path: Path) -> None:
 
 
 @pytest.mark.zenoh
+@pytest.mark.alone
 def test_a_watched_auto_start_run_ends_with_its_verdict_and_report(tmp_path: Path) -> None:
     """``--console --auto-start``: the launcher's own timeline, the page watching; at the end
     the console shows the verdict and links the report, whose verdict is above the fold (the
@@ -311,8 +326,7 @@ def test_a_watched_auto_start_run_ends_with_its_verdict_and_report(tmp_path: Pat
             (w for line in err_path.read_text().splitlines() if "operator console at" in line
              for w in line.split() if w.startswith("http://")), None), 30)
         driver.get(url)
-        body = driver.find_element("tag name", "body")
-        wait_for("the running test", lambda: body.get_attribute("data-phase") == "running", 40)
+        wait_for("the running test", lambda: data_of(driver, "phase") == "running", 40)
         assert not driver.find_element("id", "arm").is_enabled()  # the launcher's timeline
         link = wait_for("the report link", lambda: driver.find_element(
             "id", "report-link").get_attribute("href") if driver.find_element(
