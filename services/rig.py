@@ -254,7 +254,8 @@ class RigService(Service):
                 "backend": backend.name if backend else "",
                 "lifecycle": backend.lifecycle if backend else "unconfigured",
                 "fault": getattr(self, "fault", ""),
-                "backend_counters": dict(backend.counters) if backend else {}}
+                "backend_counters": dict(backend.counters) if backend else {},
+                "overrun_at": list(getattr(getattr(self, "ticks", None), "overrun_at", []))}
 
 
 def _finite(value: float) -> float:

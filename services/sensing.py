@@ -93,7 +93,8 @@ class SensingService(Service):
         lateness = getattr(self, "ticks", None)
         late = lateness.lateness[-200:] if lateness else []
         return {"period": self.config.loop.period,
-                "lateness_max": max(late) if late else 0.0}
+                "lateness_max": max(late) if late else 0.0,
+                "overrun_at": list(lateness.overrun_at) if lateness else []}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -48,6 +48,11 @@ def test_find_orders_the_kinds_and_the_summary_prints_them() -> None:
     lines = summary_lines({}, found)
     assert len(lines) == 3 and all(line.strip().startswith("anomaly") for line in lines)
     assert anomalies.find({"t": t}, {}, None) == []
+    loops = {"overruns": {"rig": {"count": 3, "times": [1.5, 7.25], "complete": True},
+                          "sensing": {"count": 0, "times": [], "complete": True}}}
+    found = anomalies.find({"t": t}, loops, None)
+    assert [a["kind"] for a in found] == ["overruns"]  # the quiet loop is not named
+    assert found[0]["text"] == "3 period(s) overrun by the rig loop (at t = 1.50, 7.25 s)"
 
 
 def test_the_substructure_holds_at_rest_before_the_start_and_counts_time_from_it() -> None:

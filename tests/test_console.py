@@ -319,7 +319,7 @@ def test_a_watched_auto_start_run_ends_with_its_verdict_and_report(tmp_path: Pat
     with err_path.open("w") as err:
         proc = subprocess.Popen(
             [*RTHM, "launch", str(deployment(tmp_path, free_port())), "--case", "hybrid_case1",
-             "--duration", "15", "--startup", "30", "--out", str(out), "--console",
+             "--duration", "8", "--startup", "30", "--out", str(out), "--console",
              "127.0.0.1:0", "--auto-start"], stdout=subprocess.PIPE, stderr=err, text=True)
     try:
         url = wait_for("the console's address", lambda: next(

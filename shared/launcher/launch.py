@@ -50,6 +50,7 @@ from rthm.rig.hardware import VIRTUAL, calibration_overrides
 from rthm.transport import messages
 from rthm.transport.bus import (
     LAUNCHER_ENV,
+    OVERRUNS_KEPT,
     SHUTDOWN_MARGIN,
     ServiceSettings,
     ZenohSettings,
@@ -236,6 +237,7 @@ class Launcher:
         self._control_lock = threading.Lock()
         self.stopped_session = False
         self.t_end = math.nan  # test time the test ended at (the stop or e-stop)
+        self.overruns: dict[str, dict[str, Any]] = {}  # the loops' overruns in the test
         self.epoch = math.inf  # the rig clock's epoch, once chosen (_orchestrate)
 
     # -- processes -------------------------------------------------------------------------
@@ -801,6 +803,7 @@ class Launcher:
         self._control(control, "estop" if problem else "stop", clock())
         self.t_end = min(clock() - t0, duration)
         self.phase = "stopping"
+        self.overruns = self._overruns(t0, self.t_end)
         if problem:
             self.problem, self.ended_at = problem, clock() - t0
             if self.status_line:
@@ -829,6 +832,25 @@ class Launcher:
                 time.sleep(0.05)
         time.sleep(0.3)
         return 1 if problem else 0
+
+    def _overruns(self, t0: float, end: float) -> dict[str, dict[str, Any]]:
+        """The periodic loops' overruns during the test (test time): asked of the rig and
+        the sensing after the stop, while they still serve."""
+        found: dict[str, dict[str, Any]] = {}
+        for name in ("rig", "sensing"):
+            try:
+                status = status_of(self.session, self.dep.rig, name, timeout=0.5)
+            except Exception:  # gone already (the fault that ended the test)
+                continue
+            kept = status.get("overrun_at")
+            if not isinstance(kept, list):
+                continue
+            inside = [(float(t) - t0, int(n)) for t, n in kept
+                      if isinstance(t, int | float) and 0.0 <= float(t) - t0 <= end]
+            found[name] = {"count": sum(n for _, n in inside),
+                           "times": [round(t, 4) for t, _ in inside],
+                           "complete": len(kept) < OVERRUNS_KEPT}
+        return found
 
     def _console_stop(self) -> str | None:
         """An E-STOP or stop from the console before the start (the test never begins)."""
@@ -1077,6 +1099,8 @@ def _outputs(launcher: Launcher, out: Path, config: Config, name: str, code: int
         return code
     result = collect(out, config, name)
     _add_host_steal(launcher, result, config.run.duration)
+    if launcher.overruns:
+        result.kpis["overruns"] = launcher.overruns
     report = write_run(result, out, report=not args.no_report)
     launcher.report_name = report.name if report is not None else ""
     launcher.verdict = summary_lines(result.kpis, anomalies.of_result(result))
@@ -1152,6 +1176,8 @@ def _report_incomplete(launcher: Launcher, out: Path, config: Config, name: str,
         return code
     result.kpis["ended"] = ended
     _add_host_steal(launcher, result, short.duration)
+    if launcher.overruns:
+        result.kpis["overruns"] = launcher.overruns
     try:
         path = write_run(result, out, report=report)
     except (ValueError, OSError) as exc:

@@ -55,7 +55,8 @@ def force_spikes(t: np.ndarray, error: np.ndarray) -> tuple[float, list[tuple[fl
 def find(signals: Mapping[str, np.ndarray], kpis: Mapping[str, Any],
          force_error: np.ndarray | None) -> list[dict[str, Any]]:
     """Each kind of anomaly the run had: ``{"kind", "count", "text", "times"}``, the most
-    serious first (a fault that ended the run, lost samples, latency, force)."""
+    serious first (a fault that ended the run, lost samples, loop overruns, latency,
+    force)."""
     found: list[dict[str, Any]] = []
     t = np.asarray(signals["t"], dtype=float)
     ended = kpis.get("ended")
@@ -76,6 +77,16 @@ def find(signals: Mapping[str, np.ndarray], kpis: Mapping[str, Any],
                     f"message){where}")
             found.append({"kind": "samples", "count": max(lost, len(gaps)), "times": gaps,
                           "text": text})
+    overruns = kpis.get("overruns")
+    if isinstance(overruns, Mapping):
+        for loop, o in overruns.items():
+            if isinstance(o, Mapping) and o.get("count"):
+                times = [float(x) for x in o.get("times", [])]
+                listed = ", ".join(f"{x:.2f}" for x in times[:SHOWN]) + (
+                    " …" if len(times) > SHOWN else "")
+                found.append({"kind": "overruns", "count": int(o["count"]), "times": times,
+                              "text": f"{o['count']}{'' if o.get('complete', True) else '+'} "
+                                      f"period(s) overrun by the {loop} loop (at t = {listed} s)"})
     if "latency" in signals:
         limit, spikes = latency_spikes(t, np.asarray(signals["latency"], dtype=float))
         if spikes:

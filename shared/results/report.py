@@ -155,6 +155,7 @@ KPI_INFO: dict[str, tuple[str, str, str]] = {
     "actuator_delay": ("Loop", "s", "the actuator's equivalent delay, measured online"),
     "command_delay": ("Loop", "s", "sample → motor command"),
     "samples": ("Loop", "-", "loop samples expected, logged, and gaps [s]"),
+    "overruns": ("Loop", "-", "periods the rig's and the sensing's loops overran, and when [s]"),
     "host_steal": ("Host", "s", "CPU time the hypervisor took from the rig host"),
     "log_bad_payloads": ("Loop", "-", "malformed messages in the log, per stream"),
     "all_finite": ("Run", "-", "every signal finite"),
@@ -505,9 +506,11 @@ def _ended_html(kpis: Mapping[str, Any]) -> list[str]:
 def _anomalies_html(found: Sequence[Mapping[str, Any]], kpis: Mapping[str, Any]) -> list[str]:
     """The anomalies with their times, right under the verdict (rthm.results.anomalies)."""
     if not found:
-        checked = "loop-latency spikes, " if "latency" in kpis else ""
-        return [f'<p class="meta">No anomalies: no {checked}force-error spikes, lost samples '
-                "or early end.</p>"]
+        checked = ("loop-latency spikes, " if "latency" in kpis else "") + (
+            "loop overruns, " if "overruns" in kpis else "") + (
+            "lost samples, " if "samples" in kpis else "")
+        return [f'<p class="meta">No anomalies: no {checked}force-error spikes or early '
+                "end.</p>"]
     items = "".join(f"<li>{html.escape(a['text'])}</li>" for a in found)
     return [f'<div class="verdict invalid"><strong>Anomalies</strong><ul>{items}</ul></div>']
 

@@ -767,6 +767,9 @@ def bind_to_launcher(begin: Callable[[str], None], *, period: float = 0.2) -> in
     return launcher
 
 
+OVERRUNS_KEPT = 200  # overruns whose times a loop keeps for the report
+
+
 class Deadlines:
     """Absolute deadlines of a periodic loop: ``next += period``; overruns are counted."""
 
@@ -775,6 +778,7 @@ class Deadlines:
         self.period = period
         self.next = clock.now() if start is None else start
         self.overruns = 0
+        self.overrun_at: list[tuple[float, int]] = []  # (first deadline missed, how many)
         self.lateness: list[float] = []
 
     def wait(self, stop: threading.Event | None = None) -> float:
@@ -785,6 +789,8 @@ class Deadlines:
             missed = math.floor((now - self.next) / self.period)
             if missed > 0:
                 self.overruns += missed
+                if len(self.overrun_at) < OVERRUNS_KEPT:
+                    self.overrun_at.append((self.next, missed))
                 self.next += missed * self.period
         delay = self.next - self.clock.now()
         if delay > 0:
