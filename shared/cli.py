@@ -361,10 +361,11 @@ def build_parser() -> argparse.ArgumentParser:
                     "(docs/operations.md)")
     sp.add_argument("--auto-start", action="store_true",
                     help="with --console: arm and start on the launcher's own timeline, as "
-                    "without a console (the page watches and can stop or E-STOP)")
+                    "without a console (the page watches and can stop or E-STOP; after the "
+                    "run it stays up while a page watches it, 60 s at most)")
     sp.add_argument("--console-token", metavar="TOKEN",
-                    help="the console's access token (default: a fresh random one, printed "
-                    "with its address)")
+                    help="the console's access token, 16 characters or more (default: a "
+                    "fresh random one, printed with its address)")
     sp.set_defaults(func=cmd_launch)
 
     sp = sub.add_parser("messages", help="the stream reference (docs/messages.md)")

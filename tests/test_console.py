@@ -264,11 +264,14 @@ def test_the_console_runs_a_test_from_the_browser(tmp_path: Path) -> None:
         print(f"E-STOP: click to the first safe motor command {safe_ms - clicked_ms:.1f} ms")
         assert 0 < safe_ms - clicked_ms < 1000
 
+        console_tab = driver.current_window_handle
+        driver.switch_to.new_window("tab")
         driver.get(link)  # the report the run ended with: marked incomplete, verdict on top
         assert "E-STOP at the console" in driver.find_element("css selector", ".note").text
         assert above_the_fold(driver, ".verdict")
         driver.save_screenshot(str(ARTIFACTS / "report_estop.png"))
-        driver.back()
+        driver.close()
+        driver.switch_to.window(console_tab)
         wait_for("the Close button", lambda: driver.find_element("id", "close").is_displayed(),
                  10)
         driver.find_element("id", "close").click()
@@ -327,7 +330,8 @@ def test_a_watched_auto_start_run_ends_with_its_verdict_and_report(tmp_path: Pat
              for w in line.split() if w.startswith("http://")), None), 30)
         driver.get(url)
         wait_for("the running test", lambda: data_of(driver, "phase") == "running", 40)
-        assert not driver.find_element("id", "arm").is_enabled()  # the launcher's timeline
+        assert data_of(driver, "operator") == "no"  # the launcher's own timeline
+        assert not driver.find_element("id", "arm").is_enabled()
         link = wait_for("the report link", lambda: driver.find_element(
             "id", "report-link").get_attribute("href") if driver.find_element(
             "id", "report-box").is_displayed() else None, 90)
@@ -335,12 +339,15 @@ def test_a_watched_auto_start_run_ends_with_its_verdict_and_report(tmp_path: Pat
         assert verdict.is_displayed() and "verdict" in verdict.text
         ARTIFACTS.mkdir(parents=True, exist_ok=True)
         driver.save_screenshot(str(ARTIFACTS / "console_verdict.png"))
+        console_tab = driver.current_window_handle
+        driver.switch_to.new_window("tab")  # the console's tab keeps polling meanwhile
         driver.get(link)
         assert driver.find_element("css selector", ".verdict").text.strip()
         assert above_the_fold(driver, ".verdict")
         assert "distributed over Zenoh" in driver.find_element("tag name", "body").text
         driver.save_screenshot(str(ARTIFACTS / "report_launch.png"))
-        driver.back()
+        driver.close()
+        driver.switch_to.window(console_tab)
         wait_for("the Close button", lambda: driver.find_element("id", "close").is_displayed(),
                  10)
         driver.find_element("id", "close").click()
@@ -415,6 +422,11 @@ def test_bench_the_console_costs_the_loop_little(tmp_path: Path, layout: str,
                     client = _Poller(url) if mode == "served" else browser(tmp_path)
                     if mode == "chromium":
                         client.get(url)
+                    # the page leaves when the run has ended (else the console stays up)
+                    wait_for("the end of the run", lambda p=err_path, q=proc: "the run has "
+                             "ended" in p.read_text() or q.poll() is not None, 120)
+                    client.quit()
+                    client = None
                 proc.wait(120)
             finally:
                 if client is not None:
@@ -431,3 +443,70 @@ def test_bench_the_console_costs_the_loop_little(tmp_path: Path, layout: str,
         print(f"{layout} {mode:>8}: latency p50 {1e3 * p50:.2f} ms, p99 {1e3 * p99:.2f} ms, "
               f"p99 / without the console {p99 / base:.3f} (target <= 1.10)")
     assert set(figures) == {"none", "served", "chromium"}
+
+
+@pytest.mark.zenoh
+def test_operator_stops_before_and_after_the_start(tmp_path: Path) -> None:
+    """Over the console's API, as the page sends them: a Stop after the start ends the test
+    early and cleanly (exit 0, the report of the test up to then, naming who stopped it); a
+    Stop before the start means the test never begins (exit 1, no report)."""
+    from test_distributed import RTHM, deployment, free_port
+
+    def operator_launch(name: str) -> tuple[subprocess.Popen[str], Path, Path, str, str]:
+        out, err_path = tmp_path / name, tmp_path / f"{name}.err"
+        with err_path.open("w") as err:
+            proc = subprocess.Popen(
+                [*RTHM, "launch", str(deployment(tmp_path, free_port())), "--case",
+                 "hybrid_case1", "--duration", "60", "--startup", "30", "--out", str(out),
+                 "--console", "127.0.0.1:0"], stdout=subprocess.PIPE, stderr=err, text=True)
+        url = wait_for("the console's address", lambda: next(
+            (w for line in err_path.read_text().splitlines() if "operator console at" in line
+             for w in line.split() if w.startswith("http://")), None), 30)
+        return proc, out, err_path, url.split("/?")[0], url.split("token=")[1]
+
+    def state(base: str, token: str) -> dict[str, Any]:
+        return dict(call(base + "/api/state", token=token)[1])
+
+    def send(base: str, token: str, command: str) -> dict[str, Any]:
+        return dict(call(f"{base}/api/{command}", method="POST", token=token)[1])
+
+    proc, out, err_path, base, token = operator_launch("after")
+    try:
+        wait_for("Arm", lambda: "arm" in state(base, token)["can"], 40)
+        assert send(base, token, "start")["ok"] is False  # not before the arm
+        assert send(base, token, "arm")["ok"]
+        wait_for("Start", lambda: "start" in state(base, token)["can"], 10)
+        assert send(base, token, "start")["ok"]
+        wait_for("three seconds of test", lambda: (state(base, token)["test_time"] or 0) > 3.0
+                 and state(base, token)["started"], 15)
+        answer = send(base, token, "stop")
+        assert answer["ok"] and "report" in answer["message"]
+        wait_for("the end", lambda: state(base, token)["phase"] == "ended", 60)
+        assert send(base, token, "close")["ok"]
+        proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err_path.read_text()
+    ended = json.loads((out / "kpis.json").read_text())["ended"]
+    assert ended["cause"].startswith("stopped by the operator (console@127.0.0.1)")
+    assert 3.0 < ended["t"] < 20.0 and (out / "report.html").is_file()
+
+    proc, out, err_path, base, token = operator_launch("before")
+    try:
+        wait_for("Arm", lambda: "arm" in state(base, token)["can"], 40)
+        assert send(base, token, "arm")["ok"]
+        answer = send(base, token, "stop")
+        assert answer["ok"] and "will not begin" in answer["message"]
+        wait_for("the end", lambda: state(base, token)["phase"] == "ended", 60)
+        assert state(base, token)["report"] == ""  # the page says why, with no report
+        assert send(base, token, "close")["ok"]
+        proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 1
+    assert "before the start" in err_path.read_text()
+    assert not (out / "kpis.json").exists()

@@ -35,7 +35,7 @@ from collections import deque
 from importlib import resources
 from pathlib import Path
 from typing import Any, Protocol
-from urllib.parse import parse_qs, urlparse
+from urllib.parse import parse_qs, quote, urlparse
 
 import zenoh
 
@@ -204,7 +204,7 @@ class Console:
     @property
     def url(self) -> str:
         host = f"[{self.host}]" if ":" in self.host else self.host
-        return f"http://{host}:{self.port}/?token={self.token}"
+        return f"http://{host}:{self.port}/?token={quote(self.token, safe='')}"
 
     def start(self) -> None:
         self.thread.start()

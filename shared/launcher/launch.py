@@ -70,8 +70,10 @@ before the start; hardware adds its answer timeouts (:meth:`Launcher.preroll`)."
 ARM_AT = -1.0  # rig time of the arm [s]
 ARM_SETTLE = 1.0  # s an operator's arm holds the initial tension before a start is taken
 DRAIN_EVERY = 0.01  # s between the reads of the launcher's stream channels
+DRAIN_MOST = 64  # messages read of one channel per read
 AUTO_LINGER = 60.0  # s an --auto-start console stays up after the run while a page watches
 WATCHED = 5.0  # s since a page's last poll for it to count as watching
+OPERATOR_WATCHED = 120.0  # the same in operator mode (a background tab polls seldom)
 DEAD_MAN = 15.0  # s an armed rig waits for Start with no console page polling before it stops
 
 
@@ -334,13 +336,18 @@ class Launcher:
         """The launcher's streams, read off their Zenoh channels (:meth:`_on_stream` each)."""
         while not done.wait(DRAIN_EVERY):
             for sub in subs.values():
-                try:
-                    sample = sub.try_recv()
-                    while sample is not None:
-                        self._on_stream(sample)
+                for _ in range(DRAIN_MOST):  # a flood on one stream never starves the rest
+                    try:
                         sample = sub.try_recv()
-                except Exception:  # the session closing under us
-                    return
+                    except Exception:  # the session closing under us
+                        return
+                    if sample is None:
+                        break
+                    try:
+                        self._on_stream(sample)
+                    except Exception as exc:  # a bug must not end the watching
+                        print(f"rthm launch: a {sample.key_expr} message was not read: {exc}",
+                              file=sys.stderr)
 
     def _on_stream(self, sample: Any) -> None:
         key = str(sample.key_expr)
@@ -436,6 +443,8 @@ class Launcher:
         if command == "stop":
             self.early_stop = who
             self.say(f"stop from {who}")
+            if self.t0 == math.inf:
+                return "stopping before the start: the test will not begin (no report)"
             return "stopping: the actuation makes the rig safe, then the report is written"
         self.requests.append(command)
         self.say(f"{command} from {who}")
@@ -670,7 +679,7 @@ class Launcher:
                  f"waiting for {len(wanted)} services on {', '.join(self.dep.hosts)} (up to "
                  f"{self.startup:g} s)")
         while time.monotonic() < deadline:
-            dead = self._dead()
+            dead = self._dead() or self._console_stop()
             if dead:
                 return dead
             with self._lock:
@@ -710,7 +719,7 @@ class Launcher:
         is not, named."""
         waiting = list(self.dep.all_services())
         while waiting:
-            dead = self._dead()
+            dead = self._dead() or self._console_stop()
             if dead:
                 return dead
             try:
@@ -763,10 +772,12 @@ class Launcher:
             if problem is None:
                 self._control(control, "arm", clock())
                 self.phase = "armed"
-                while clock() < 0.0:
+                while clock() < 0.0 and problem is None:
+                    problem = self._console_stop()
                     time.sleep(0.001)
-                self.t0 = 0.0  # the start's t: test time 0 is rig time 0
-                self._control(control, "start", self.t0)
+                if problem is None:
+                    self.t0 = 0.0  # the start's t: test time 0 is rig time 0
+                    self._control(control, "start", self.t0)
         if problem:  # before the start: nothing to report
             self.phase = "failed"
             self.say(problem)
@@ -982,6 +993,12 @@ def cmd_launch(args: Any) -> int:
     extra = service_settings(dep, extra)  # before anything is written or moved
     if host in dep.hosts and "rig" in dep.hosts[host].services:
         check_ports(dep.hardware)
+    if getattr(args, "auto_start", False) and not getattr(args, "console", None):
+        raise ConfigError("--auto-start is for a launch with --console (without one the "
+                          "launcher always runs on its own timeline)")
+    if getattr(args, "console", None) and host != dep.orchestrator:
+        raise ConfigError(f"the console is served by the orchestrating launcher (host "
+                          f"{dep.orchestrator}), not by --host {host}")
     # the host and its identities are checked here, before any folder is touched
     launcher = Launcher(dep, host, config, target or Path("runs"), startup=args.startup,
                         service_settings=extra)
@@ -1004,7 +1021,7 @@ def cmd_launch(args: Any) -> int:
     launcher.case = name
     console = None
     try:
-        if getattr(args, "console", None) and launcher.orchestrating:
+        if getattr(args, "console", None):
             console = _open_console(launcher, args, out)
         code = launcher.run(config.run.duration)
     except ConfigError:  # before anything ran (no Zenoh session): the folder as it was
@@ -1044,7 +1061,7 @@ def cmd_launch(args: Any) -> int:
         code = _outputs(launcher, out, config, name, code, args, dep)
     finally:
         if console is not None:
-            _linger(launcher, console)
+            _linger(launcher, console, code)
     return code
 
 
@@ -1062,23 +1079,22 @@ def _open_console(launcher: Launcher, args: Any, out: Path) -> Any:
     return console
 
 
-def _linger(launcher: Launcher, console: Any) -> None:
-    """After the run: an operator's console stays up with the verdict and the report until
-    its Close button or a signal; an --auto-start one while a page watches it (a poll in the
-    last :data:`WATCHED` s), for :data:`AUTO_LINGER` s at most."""
+def _linger(launcher: Launcher, console: Any, code: int) -> None:
+    """After the run, while a page watches the console (a poll in the last :data:`WATCHED`
+    s; :data:`OPERATOR_WATCHED` in operator mode, whose tab may be in the background), it
+    stays up with the verdict and the report: until its Close button or a signal in operator
+    mode, for :data:`AUTO_LINGER` s at most with --auto-start. Not after a signal."""
     launcher.phase = "ended"
+    watched = OPERATOR_WATCHED if launcher.operator else WATCHED
     try:
-        if launcher.operator:
-            launcher.say("the run has ended: the console shows its report until you press "
-                         "Close there (or Ctrl-C here)")
-            while not console.closed.wait(0.2):
-                pass
-        elif time.monotonic() - console.last_poll < WATCHED:
-            launcher.say(f"the run has ended: the console shows its report for up to "
-                         f"{AUTO_LINGER:g} s while a page watches it (Close there ends it)")
-            until = time.monotonic() + AUTO_LINGER
+        if code < 128 and time.monotonic() - console.last_poll < watched:
+            what = "its report" if launcher.report_name else "how it ended (no report)"
+            launcher.say(f"the run has ended: the console shows {what} " + (
+                "until you press Close there (or Ctrl-C here)" if launcher.operator else
+                f"for up to {AUTO_LINGER:g} s while a page watches it (Close there ends it)"))
+            until = time.monotonic() + (math.inf if launcher.operator else AUTO_LINGER)
             while time.monotonic() < until and not console.closed.wait(0.2) and \
-                    time.monotonic() - console.last_poll < WATCHED:
+                    time.monotonic() - console.last_poll < watched:
                 pass
     except KeyboardInterrupt:
         pass

@@ -127,3 +127,19 @@ def force_error(result: RunResult) -> np.ndarray | None:
 def of_result(result: RunResult) -> list[dict[str, Any]]:
     """:func:`find` for a run."""
     return find(result.signals, result.kpis, force_error(result))
+
+
+def checked(result: RunResult) -> list[str]:
+    """What :func:`of_result` looks for in this run, in words (a report's "no anomalies" line
+    names only these)."""
+    kpis, sig = result.kpis, result.signals
+    out = ["early end"]
+    if "samples" in kpis:
+        out.append("lost samples")
+    if "overruns" in kpis:
+        out.append("loop overruns")
+    if "latency" in sig and np.isfinite(np.asarray(sig["latency"], dtype=float)).any():
+        out.append("loop-latency spikes")
+    if force_error(result) is not None:
+        out.append("force-error spikes")
+    return out

@@ -61,6 +61,9 @@ pre { background: #f7f7f7; padding: 1em; overflow-x: auto; font-size: 0.85em; }
 .verdict.valid { border-color: #2a7; background: #eefaf2; }
 .verdict.invalid { border-color: #c33; background: #fdf0f0; }
 .verdict ul { margin: 0.4em 0 0 0; }
+.anomalies { border: 2px solid #d98b00; border-radius: 4px; padding: 0.6em 1em; margin: 1em 0;
+             background: #fff8e8; }
+.anomalies ul { margin: 0.4em 0 0 0; }
 """
 
 
@@ -503,16 +506,12 @@ def _ended_html(kpis: Mapping[str, Any]) -> list[str]:
             "</p>"]
 
 
-def _anomalies_html(found: Sequence[Mapping[str, Any]], kpis: Mapping[str, Any]) -> list[str]:
+def _anomalies_html(found: Sequence[Mapping[str, Any]], checked: Sequence[str]) -> list[str]:
     """The anomalies with their times, right under the verdict (rthm.results.anomalies)."""
     if not found:
-        checked = ("loop-latency spikes, " if "latency" in kpis else "") + (
-            "loop overruns, " if "overruns" in kpis else "") + (
-            "lost samples, " if "samples" in kpis else "")
-        return [f'<p class="meta">No anomalies: no {checked}force-error spikes or early '
-                "end.</p>"]
+        return [f'<p class="meta">No anomalies: no {", ".join(checked)}.</p>']
     items = "".join(f"<li>{html.escape(a['text'])}</li>" for a in found)
-    return [f'<div class="verdict invalid"><strong>Anomalies</strong><ul>{items}</ul></div>']
+    return [f'<div class="anomalies"><strong>Anomalies</strong><ul>{items}</ul></div>']
 
 
 def _what_ran(result: RunResult, fs: float, duration: float) -> str:
@@ -654,7 +653,7 @@ def write_report(result: RunResult, out_dir: Path) -> Path:
         _what_ran(result, fs, duration),
         *_ended_html(result.kpis),
         *validity[:1],
-        *_anomalies_html(anomalies.of_result(result), result.kpis),
+        *_anomalies_html(anomalies.of_result(result), anomalies.checked(result)),
         *validity[1:],
         "<h2>Key performance indicators</h2>",
         _kpi_table(result.kpis),
