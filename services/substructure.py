@@ -36,7 +36,9 @@ class SubstructureService(Service):
             # minutes); its first step is the test's first sample, at load time 0
             out = self.model.hold(msg["t"], msg["x_pred"])
         else:
-            out = self.model.step(msg["t"], msg["x_pred"], msg["horizon_sub"], t0=t0)
+            # its first step runs the model from the start to the sample's model time
+            out = self.model.step(msg["t"], msg["x_pred"], msg["horizon_sub"], t0=t0,
+                                  catch_up=True)
         # x_N and F_ext stand for the model's time t + horizon_sub (SubstructureOutput)
         self.publish("force_ref", msg["t"], force_ref=out.force, x_N=out.x_N,
                      F_ext=out.F_ext if out.F_ext == out.F_ext else 0.0)

@@ -72,3 +72,23 @@ def test_the_substructure_holds_at_rest_before_the_start_and_counts_time_from_it
         b = late.step(t0 + 0.02 * k, x, 0.046, t0=t0)
         assert abs(a.force - b.force) < 1e-9 and abs(a.t_model - b.t_model) < 1e-9
         assert abs(a.F_ext - b.F_ext) < 1e-9
+
+
+def test_a_held_model_catches_up_to_its_lead_at_the_start() -> None:
+    """The substructure learns of the start only with it: its first step runs the model from
+    rest at model time 0 to the sample's model time t − t0 + horizon_sub, each step with its
+    own load, as a model that had run from the start would (here: one stepped sample by sample
+    with no horizon, from the same rest)."""
+    _, config = resolve("hybrid_case1", ["run.duration=20"])  # a 3 N step load at t = 0
+    T, x_P0, t0 = config.loop.period, 0.244, 57.3
+    held = NumericalSubstructure(config, x_P0=x_P0)
+    held.hold(t0 - T, x_P0)
+    first = held.step(t0, x_P0, 3 * T, t0=t0, catch_up=True)
+    ran = NumericalSubstructure(config, x_P0=x_P0)
+    for k in range(3):
+        ran.step(k * T, x_P0, 0.0)
+    same = ran.step(3 * T, x_P0, 0.0)
+    assert abs(first.t_model - 3 * T) < 1e-12
+    assert abs(first.force - same.force) < 1e-9 and abs(first.x_N - same.x_N) < 1e-12
+    rest = NumericalSubstructure(config, x_P0=x_P0)
+    assert abs(held.position() - rest.position()) > 1e-5  # it moved: the load acted

@@ -231,7 +231,7 @@ class NumericalSubstructure:
         return float(load_signal(self.config, np.array([t]))[0])
 
     def step(self, t_sample: float, x_pred: float, horizon_sub: float, *,
-             t0: float = 0.0) -> SubstructureOutput:
+             t0: float = 0.0, catch_up: bool = False) -> SubstructureOutput:
         """The output for the sample at ``t_sample`` (:class:`SubstructureOutput`).
 
         Hybrid: the model advances one period per sample (several after a lost one, input
@@ -239,6 +239,12 @@ class NumericalSubstructure:
         gives F_N = k_N(x_N − x_P) (5.2) in model scale. Other modes: the load case at
         ``t_sample``. ``t0`` is the rig time the test began at: the load's time is
         ``t_sample − t0`` (the returned ``t_model`` too).
+
+        ``catch_up`` (the first step of a model held at rest until a start it learnt of only
+        then): the model first runs from rest at model time 0 to ``t_model``, one step per
+        period with the load of each step's own time and the position held, so that its
+        output stands for ``t_model`` as a model that ran from the start would: the
+        substructure's lead over the rig is there from the first reference on.
         """
         if self.mode != "hybrid":  # the model does not move: its state held
             return SubstructureOutput(self.load(t_sample - t0), math.nan, self.position(),
@@ -252,6 +258,13 @@ class NumericalSubstructure:
         u = np.array([self.scale.force(F_ext), self.scale.length(x_pred), self.g])
         y = np.zeros(1)
         x_N = self.position()
+        if catch_up and self.last_t is None:
+            # from rest at model time 0 up to t_model: k steps, then the output's step
+            for k in range(max(0, round(t_model / self.period))):
+                before = np.array([self.scale.force(self.load(k * self.period)),
+                                   self.scale.length(x_pred), self.g])
+                self.x, _ = self.model.step(self.x, before)
+            steps = 1
         for _ in range(steps):
             x_N = self.position()  # the state the output comes from
             self.x, y = self.model.step(self.x, u)

@@ -424,6 +424,8 @@ class Service:
             if command == "start" and self.start_t is None and source.startswith(
                     "orchestrator@"):
                 self.start_t = float(msg["t"])
+                log.info("%s: start at rig time %.3f s, taken at %.3f s", self.name,
+                         self.start_t, self.clock.now())
             if command in ("stop", "estop"):
                 self.stopped_by = source
                 if command == "estop":
