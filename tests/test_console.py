@@ -206,23 +206,59 @@ def first_safe_command_ns(out: Path) -> int:
     return min(times)
 
 
+def console_launch(tmp: Path, name: str, duration: float, *extra: str
+                   ) -> tuple[subprocess.Popen[str], Path, Path, str]:
+    """``rthm launch --console 127.0.0.1:0`` of Case I on loopback: the process, its --out,
+    its standard error's file and the console's address (with its token)."""
+    from test_distributed import RTHM, deployment, free_port
+
+    out, err_path = tmp / name, tmp / f"{name}.err"
+    with err_path.open("w") as err:
+        proc = subprocess.Popen(
+            [*RTHM, "launch", str(deployment(tmp, free_port())), "--case", "hybrid_case1",
+             "--duration", f"{duration:g}", "--startup", "30", "--out", str(out), "--console",
+             "127.0.0.1:0", *extra], stdout=subprocess.PIPE, stderr=err, text=True)
+    url = wait_for("the console's address", lambda: next(
+        (w for line in err_path.read_text().splitlines() if "operator console at" in line
+         for w in line.split() if w.startswith("http://")), None), 30)
+    return proc, out, err_path, url
+
+
+def report_in_a_tab(driver: Any, link: str, screenshot: str) -> str:
+    """Open the report in a second tab (the console's keeps polling), check that its verdict
+    is above the fold, save the screenshot; back to the console. The report's text."""
+    console_tab = driver.current_window_handle
+    driver.switch_to.new_window("tab")
+    driver.get(link)
+    assert driver.find_element("css selector", ".verdict").text.strip()
+    assert above_the_fold(driver, ".verdict")
+    text = str(driver.find_element("tag name", "body").text)
+    driver.save_screenshot(str(ARTIFACTS / screenshot))
+    driver.close()
+    driver.switch_to.window(console_tab)
+    return text
+
+
+def close_console(driver: Any, proc: subprocess.Popen[str]) -> None:
+    """The page's Close button, then the launcher's end."""
+    wait_for("the Close button", lambda: driver.find_element("id", "close").is_displayed(), 10)
+    driver.find_element("id", "close").click()
+    proc.wait(30)
+
+
+def stop_all(driver: Any, proc: subprocess.Popen[str]) -> None:
+    driver.quit()
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()
+
+
 @pytest.mark.zenoh
 @pytest.mark.alone  # a browser beside other launches takes the CPU their loops judge by
 def test_the_console_runs_a_test_from_the_browser(tmp_path: Path) -> None:
-    from test_distributed import RTHM, deployment, free_port
-
     driver = browser(tmp_path)
-    out = tmp_path / "run"
-    err_path = tmp_path / "launch.err"
-    with err_path.open("w") as err:
-        proc = subprocess.Popen(
-            [*RTHM, "launch", str(deployment(tmp_path, free_port())), "--case", "hybrid_case1",
-             "--duration", "60", "--startup", "30", "--out", str(out), "--console",
-             "127.0.0.1:0"], stdout=subprocess.PIPE, stderr=err, text=True)
+    proc, out, err_path, url = console_launch(tmp_path, "run", 60)
     try:
-        url = wait_for("the console's address", lambda: next(
-            (w for line in err_path.read_text().splitlines() if "operator console at" in line
-             for w in line.split() if w.startswith("http://")), None), 30)
         driver.get(url)
         wait_for("six services alive and the Arm button", lambda: data_of(
             driver, "alive") == "6" and driver.find_element("id", "arm").is_enabled(), 40)
@@ -264,23 +300,11 @@ def test_the_console_runs_a_test_from_the_browser(tmp_path: Path) -> None:
         print(f"E-STOP: click to the first safe motor command {safe_ms - clicked_ms:.1f} ms")
         assert 0 < safe_ms - clicked_ms < 1000
 
-        console_tab = driver.current_window_handle
-        driver.switch_to.new_window("tab")
-        driver.get(link)  # the report the run ended with: marked incomplete, verdict on top
-        assert "E-STOP at the console" in driver.find_element("css selector", ".note").text
-        assert above_the_fold(driver, ".verdict")
-        driver.save_screenshot(str(ARTIFACTS / "report_estop.png"))
-        driver.close()
-        driver.switch_to.window(console_tab)
-        wait_for("the Close button", lambda: driver.find_element("id", "close").is_displayed(),
-                 10)
-        driver.find_element("id", "close").click()
-        proc.wait(30)
+        # the report the run ended with: marked incomplete, its verdict on top
+        assert "E-STOP at the console" in report_in_a_tab(driver, link, "report_estop.png")
+        close_console(driver, proc)
     finally:
-        driver.quit()
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        stop_all(driver, proc)
     err_text = err_path.read_text()
     assert proc.returncode == 1, err_text  # an E-STOP ended it: not a clean run
     assert "E-STOP at the console (console@127.0.0.1" in err_text
@@ -314,20 +338,9 @@ def test_a_watched_auto_start_run_ends_with_its_verdict_and_report(tmp_path: Pat
     """``--console --auto-start``: the launcher's own timeline, the page watching; at the end
     the console shows the verdict and links the report, whose verdict is above the fold (the
     screenshots of a distributed run's report are artifacts)."""
-    from test_distributed import RTHM, deployment, free_port
-
     driver = browser(tmp_path)
-    out = tmp_path / "run"
-    err_path = tmp_path / "launch.err"
-    with err_path.open("w") as err:
-        proc = subprocess.Popen(
-            [*RTHM, "launch", str(deployment(tmp_path, free_port())), "--case", "hybrid_case1",
-             "--duration", "8", "--startup", "30", "--out", str(out), "--console",
-             "127.0.0.1:0", "--auto-start"], stdout=subprocess.PIPE, stderr=err, text=True)
+    proc, out, err_path, url = console_launch(tmp_path, "run", 8, "--auto-start")
     try:
-        url = wait_for("the console's address", lambda: next(
-            (w for line in err_path.read_text().splitlines() if "operator console at" in line
-             for w in line.split() if w.startswith("http://")), None), 30)
         driver.get(url)
         wait_for("the running test", lambda: data_of(driver, "phase") == "running", 40)
         assert data_of(driver, "operator") == "no"  # the launcher's own timeline
@@ -339,24 +352,10 @@ def test_a_watched_auto_start_run_ends_with_its_verdict_and_report(tmp_path: Pat
         assert verdict.is_displayed() and "verdict" in verdict.text
         ARTIFACTS.mkdir(parents=True, exist_ok=True)
         driver.save_screenshot(str(ARTIFACTS / "console_verdict.png"))
-        console_tab = driver.current_window_handle
-        driver.switch_to.new_window("tab")  # the console's tab keeps polling meanwhile
-        driver.get(link)
-        assert driver.find_element("css selector", ".verdict").text.strip()
-        assert above_the_fold(driver, ".verdict")
-        assert "distributed over Zenoh" in driver.find_element("tag name", "body").text
-        driver.save_screenshot(str(ARTIFACTS / "report_launch.png"))
-        driver.close()
-        driver.switch_to.window(console_tab)
-        wait_for("the Close button", lambda: driver.find_element("id", "close").is_displayed(),
-                 10)
-        driver.find_element("id", "close").click()
-        proc.wait(30)
+        assert "distributed over Zenoh" in report_in_a_tab(driver, link, "report_launch.png")
+        close_console(driver, proc)
     finally:
-        driver.quit()
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        stop_all(driver, proc)
     assert proc.returncode == 0, err_path.read_text()
     assert (out / "loop.png").is_file() and (out / "anomalies.json").is_file()
 
@@ -450,18 +449,8 @@ def test_operator_stops_before_and_after_the_start(tmp_path: Path) -> None:
     """Over the console's API, as the page sends them: a Stop after the start ends the test
     early and cleanly (exit 0, the report of the test up to then, naming who stopped it); a
     Stop before the start means the test never begins (exit 1, no report)."""
-    from test_distributed import RTHM, deployment, free_port
-
     def operator_launch(name: str) -> tuple[subprocess.Popen[str], Path, Path, str, str]:
-        out, err_path = tmp_path / name, tmp_path / f"{name}.err"
-        with err_path.open("w") as err:
-            proc = subprocess.Popen(
-                [*RTHM, "launch", str(deployment(tmp_path, free_port())), "--case",
-                 "hybrid_case1", "--duration", "60", "--startup", "30", "--out", str(out),
-                 "--console", "127.0.0.1:0"], stdout=subprocess.PIPE, stderr=err, text=True)
-        url = wait_for("the console's address", lambda: next(
-            (w for line in err_path.read_text().splitlines() if "operator console at" in line
-             for w in line.split() if w.startswith("http://")), None), 30)
+        proc, out, err_path, url = console_launch(tmp_path, name, 60)
         return proc, out, err_path, url.split("/?")[0], url.split("token=")[1]
 
     def state(base: str, token: str) -> dict[str, Any]:
