@@ -601,10 +601,14 @@ class Launcher:
             try:
                 if self.orchestrating:  # the host the test is judged on: the rig's
                     self.steal.start()
+                extra = self.extra
+                if self.operator:  # the model waits at rest for the operator's start
+                    extra = {**extra, "substructure": {**extra.get("substructure", {}),
+                                                       "start_on_command": True}}
                 for members in self.host.processes:
                     self._spawn(members, [
                         service_file(self.out, name, self.dep, self.host, self.config, 0.0,
-                                     self.extra, self.run_id if self.orchestrating else "",
+                                     extra, self.run_id if self.orchestrating else "",
                                      epoch_file)
                         for name in members])
                 code = self._orchestrate(control, duration) if self.orchestrating \

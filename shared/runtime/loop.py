@@ -221,6 +221,7 @@ class NumericalSubstructure:
         xf = self.scale.length(x_P0)
         Ff = self.scale.force(config.load.offset)
         self.x = models.rest_state(s, self.model, Ff, xf, self.g)
+        self.rest = self.x.copy()
         self.last_t: float | None = None
 
     def position(self) -> float:
@@ -271,6 +272,11 @@ class NumericalSubstructure:
         self.last_t = t_sample
         return SubstructureOutput(float(self.scale.force_to_model(float(y[0]))), F_ext, x_N,
                                   t_model)
+
+    def reset(self) -> None:
+        """Back to rest, as before its first step (a test that began elsewhere than assumed)."""
+        self.x = self.rest.copy()
+        self.last_t = None
 
     def hold(self, t_sample: float, x_pred: float) -> SubstructureOutput:
         """The output for a sample before the test began: the model's state held where it

@@ -124,6 +124,11 @@ class ServiceSettings:
                           "shares the clock)", lo=0.0, lo_open=True, hi=10.0)
     stream_period: float = param(0.004, "s", "virtual rig: the raw frame period", lo=0.0,
                                  lo_open=True, hi=1.0)
+    start_on_command: bool = param(False, "-", "substructure: the test starts at the start "
+                                   "command's t (an operator's Start at the console), and the "
+                                   "model waits at rest for it; off: at rig time 0, the "
+                                   "launcher's own timeline, whenever the command comes (a "
+                                   "start at another t moves it there); set by the launcher")
     priority: int = param(0, "-", "SCHED_FIFO priority of the process (1-99; 0: the normal "
                           "scheduler); its threads, Zenoh's among them, inherit it. Needs root "
                           "or CAP_SYS_NICE (LimitRTPRIO=)", lo=0, hi=99)
