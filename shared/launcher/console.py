@@ -164,6 +164,7 @@ class Console:
         self.sampler: Sampler | None = None
         self.closed = threading.Event()  # the page's Close button, after the run
         self.last_poll = time.monotonic()  # a page asked for the state (the armed dead man)
+        self.polled = False  # a page has asked at all
         if token is not None and len(token) < 16:
             raise ConfigError("--console-token must be at least 16 characters")
         self.status: dict[str, dict[str, Any]] = {}
@@ -303,7 +304,7 @@ class Console:
 
     def state(self) -> dict[str, Any]:
         now = time.monotonic()
-        self.last_poll = now
+        self.last_poll, self.polled = now, True
         if now - self._status_at >= STATUS_EVERY and self._status_lock.acquire(blocking=False):
             try:  # one page's request asks the services; the others take the last answers
                 self._status_at = now

@@ -1084,14 +1084,15 @@ def _open_console(launcher: Launcher, args: Any, out: Path) -> Any:
 
 
 def _linger(launcher: Launcher, console: Any, code: int) -> None:
-    """After the run, while a page watches the console (a poll in the last :data:`WATCHED`
-    s; :data:`OPERATOR_WATCHED` in operator mode, whose tab may be in the background), it
-    stays up with the verdict and the report: until its Close button or a signal in operator
-    mode, for :data:`AUTO_LINGER` s at most with --auto-start. Not after a signal."""
+    """After the run, while a page watches the console (one has polled, the last time within
+    :data:`WATCHED` s; :data:`OPERATOR_WATCHED` in operator mode, whose tab may be in the
+    background), it stays up with the verdict and the report: until its Close button or a
+    signal in operator mode, for :data:`AUTO_LINGER` s at most with --auto-start. Not after
+    a signal."""
     launcher.phase = "ended"
     watched = OPERATOR_WATCHED if launcher.operator else WATCHED
     try:
-        if code < 128 and time.monotonic() - console.last_poll < watched:
+        if code < 128 and console.polled and time.monotonic() - console.last_poll < watched:
             what = "its report" if launcher.report_name else "how it ended (no report)"
             launcher.say(f"the run has ended: the console shows {what} " + (
                 "until you press Close there (or Ctrl-C here)" if launcher.operator else
