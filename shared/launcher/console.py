@@ -290,8 +290,9 @@ class Console:
             self._json(handler, 403, {"error": "commands need the console's token header"})
             return
         if url.path == "/api/close":
-            self.closed.set()
+            # the answer first: the launcher shuts the server down once it sees the event
             self._json(handler, 200, {"ok": True, "message": "console closing"})
+            self.closed.set()
             return
         command = url.path.removeprefix("/api/")
         if command not in COMMANDS:
