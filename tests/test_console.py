@@ -24,7 +24,8 @@ import msgpack
 import pytest
 
 from rthm.config import ConfigError
-from rthm.launcher.console import Console, _finite, parse_address
+from rthm.launcher.console import Console, parse_address
+from rthm.results.output import strict_json
 
 ROOT = Path(__file__).resolve().parents[1]
 ARTIFACTS = Path(os.environ.get("RTHM_ARTIFACTS", ROOT / "artifacts")) / "screenshots"
@@ -135,7 +136,7 @@ def test_a_taken_port_is_one_clear_error(console: Any, tmp_path: Path) -> None:
 
 
 def test_non_finite_values_become_null() -> None:
-    assert _finite({"a": [1.0, float("inf"), {"b": float("nan")}], "c": "x"}) == \
+    assert strict_json({"a": [1.0, float("inf"), {"b": float("nan")}], "c": "x"}) == \
         {"a": [1.0, None, {"b": None}], "c": "x"}
 
 

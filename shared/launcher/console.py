@@ -40,7 +40,9 @@ from urllib.parse import parse_qs, quote, urlparse
 import zenoh
 
 from rthm.config import ConfigError
+from rthm.results.output import strict_json
 from rthm.transport import messages
+from rthm.transport.bus import take
 
 log = logging.getLogger("rthm.console")
 
@@ -116,14 +118,13 @@ class Sampler:
         last_t = -math.inf
         while not self._stop.wait(1.0 / SAMPLE_RATE):
             for stream, sub in self.subs.items():
-                try:
-                    sample = sub.try_recv()
-                except Exception:  # the session closed under us
+                samples = take(sub, 1)  # a ring of one: the newest
+                if samples is None:
                     return
-                if sample is None:
-                    continue
                 try:
-                    self.newest[stream] = messages.decode(stream, sample.payload.to_bytes())
+                    for sample in samples:
+                        self.newest[stream] = messages.decode(stream,
+                                                              sample.payload.to_bytes())
                 except messages.DecodeError:
                     continue  # the services count it; a plot just skips it
             pred = self.newest.get("predicted")
@@ -259,7 +260,7 @@ class Console:
                                                "the launcher printed)"})
             return
         if url.path == "/api/state":
-            self._json(handler, 200, _finite(self.state()))
+            self._json(handler, 200, strict_json(self.state()))
         elif url.path == "/api/series":
             try:
                 seq = int((query.get("since") or ["0"])[0])
@@ -267,7 +268,7 @@ class Console:
                 self._json(handler, 400, {"error": "since must be a whole number"})
                 return
             points = self.sampler.since(seq) if self.sampler is not None else []
-            self._json(handler, 200, {"columns": SERIES, "points": _finite(points)})
+            self._json(handler, 200, {"columns": SERIES, "points": strict_json(points)})
         elif url.path.startswith("/report/"):
             self._report_file(handler, url.path[len("/report/"):])
         else:
@@ -313,14 +314,3 @@ class Console:
             finally:
                 self._status_lock.release()
         return {**self.launcher.console_state(), "status": self.status}
-
-
-def _finite(data: Any) -> Any:
-    """``data`` with every non-finite float as None (JSON has no NaN)."""
-    if isinstance(data, float):
-        return data if math.isfinite(data) else None
-    if isinstance(data, dict):
-        return {k: _finite(v) for k, v in data.items()}
-    if isinstance(data, list | tuple):
-        return [_finite(v) for v in data]
-    return data

@@ -54,6 +54,7 @@ from rthm.transport.bus import (
     SHUTDOWN_MARGIN,
     ServiceSettings,
     ZenohSettings,
+    take,
     write_epoch,
 )
 from rthm.transport.roles import SAFETY_ORDER
@@ -336,13 +337,10 @@ class Launcher:
         """The launcher's streams, read off their Zenoh channels (:meth:`_on_stream` each)."""
         while not done.wait(DRAIN_EVERY):
             for sub in subs.values():
-                for _ in range(DRAIN_MOST):  # a flood on one stream never starves the rest
-                    try:
-                        sample = sub.try_recv()
-                    except Exception:  # the session closing under us
-                        return
-                    if sample is None:
-                        break
+                samples = take(sub, DRAIN_MOST)  # a flood on one never starves the rest
+                if samples is None:
+                    return
+                for sample in samples:
                     try:
                         self._on_stream(sample)
                     except Exception as exc:  # a bug must not end the watching

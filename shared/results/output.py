@@ -61,12 +61,13 @@ def _json_default(value: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {value!r}")
 
 
-def _clean(value: Any) -> Any:
-    """Non-finite floats become null so that kpis.json is strict JSON."""
+def strict_json(value: Any) -> Any:
+    """``value`` with every non-finite float as None, for strict JSON (kpis.json, the
+    console's answers)."""
     if isinstance(value, dict):
-        return {k: _clean(v) for k, v in value.items()}
+        return {k: strict_json(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
-        return [_clean(v) for v in value]
+        return [strict_json(v) for v in value]
     if isinstance(value, float | np.floating) and not math.isfinite(float(value)):
         return None
     return value
@@ -311,12 +312,13 @@ def write_run(result: RunResult, out: Path, *, report: bool = True) -> Path | No
     mat.update({f"baseline_{k}": np.asarray(v, dtype=float) for k, v in result.baseline.items()})
     sio.savemat(out / "timeseries.mat", mat, do_compression=True)
     (out / "kpis.json").write_text(
-        json.dumps(_clean(result.kpis), indent=2, default=_json_default, allow_nan=False) + "\n"
+        json.dumps(strict_json(result.kpis), indent=2, default=_json_default,
+                   allow_nan=False) + "\n"
     )
     from rthm.results import anomalies
 
     (out / "anomalies.json").write_text(json.dumps(
-        _clean(anomalies.of_result(result)), indent=2, default=_json_default,
+        strict_json(anomalies.of_result(result)), indent=2, default=_json_default,
         allow_nan=False) + "\n")
     if not report:
         return None

@@ -774,6 +774,23 @@ def bind_to_launcher(begin: Callable[[str], None], *, period: float = 0.2) -> in
     return launcher
 
 
+def take(channel: Any, most: int) -> list[Any] | None:
+    """Up to ``most`` samples waiting in a Zenoh channel subscriber (a ring or FIFO handler),
+    oldest first, without blocking; None once its session has closed. For a reader off the
+    routing path: a Python callback there holds up the routing of its message while it waits
+    for the GIL."""
+    samples: list[Any] = []
+    for _ in range(most):
+        try:
+            sample = channel.try_recv()
+        except Exception:  # the session closed under the reader
+            return None
+        if sample is None:
+            break
+        samples.append(sample)
+    return samples
+
+
 OVERRUNS_KEPT = 200  # overruns whose times a loop keeps for the report
 
 
