@@ -247,11 +247,16 @@ def close_console(driver: Any, proc: subprocess.Popen[str]) -> None:
     proc.wait(30)
 
 
-def stop_all(driver: Any, proc: subprocess.Popen[str]) -> None:
-    driver.quit()
+def end(proc: subprocess.Popen[str]) -> None:
+    """The launch ended, killed if a failed test left it running."""
     if proc.poll() is None:
         proc.kill()
         proc.wait()
+
+
+def stop_all(driver: Any, proc: subprocess.Popen[str]) -> None:
+    driver.quit()
+    end(proc)
 
 
 @pytest.mark.zenoh
@@ -431,9 +436,7 @@ def test_bench_the_console_costs_the_loop_little(tmp_path: Path, layout: str,
             finally:
                 if client is not None:
                     client.quit()
-                if proc.poll() is None:
-                    proc.kill()
-                    proc.wait()
+                end(proc)
             latency = json.loads((out / "kpis.json").read_text())["latency"]
             figures.setdefault(mode, []).append((latency["median"], latency["p99"]))
     base = sum(p99 for _, p99 in figures["none"]) / rounds
@@ -475,9 +478,7 @@ def test_operator_stops_before_and_after_the_start(tmp_path: Path) -> None:
         assert send(base, token, "close")["ok"]
         proc.wait(30)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        end(proc)
     assert proc.returncode == 0, err_path.read_text()
     ended = json.loads((out / "kpis.json").read_text())["ended"]
     assert ended["cause"].startswith("stopped by the operator (console@127.0.0.1)")
@@ -494,9 +495,7 @@ def test_operator_stops_before_and_after_the_start(tmp_path: Path) -> None:
         assert send(base, token, "close")["ok"]
         proc.wait(30)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        end(proc)
     assert proc.returncode == 1
     assert "before the start" in err_path.read_text()
     assert not (out / "kpis.json").exists()

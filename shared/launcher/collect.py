@@ -11,6 +11,7 @@ import numpy as np
 
 from rthm.config import Config, ConfigError
 from rthm.logs.tools import read_valid
+from rthm.transport.bus import epoch_run
 
 
 def model_times(force_ref: dict[str, np.ndarray] | None,
@@ -46,17 +47,6 @@ def test_start(streams: dict[str, dict[str, np.ndarray]], run: str = "") -> floa
     return float(np.min(control["t"][ours])) if ours.any() else 0.0
 
 
-def _run_id(out: Path) -> str:
-    """The run id the orchestrating launcher wrote beside the epoch ("" if none)."""
-    import json
-
-    try:
-        run = json.loads((out / "services" / "epoch.json").read_text()).get("run", "")
-    except (OSError, ValueError, AttributeError):
-        return ""
-    return run if isinstance(run, str) else ""
-
-
 def collect(out: Path, config: Config, case: str) -> Any:
     """Build a RunResult from the logger's MCAP file: the loop signals on the state grid."""
     from rthm.cases import initial_tension, load_signal
@@ -71,7 +61,7 @@ def collect(out: Path, config: Config, case: str) -> Any:
     T = config.loop.period
     if "predicted" not in streams or "motor_cmd" not in streams:
         raise ConfigError("the log holds no loop data (predicted/motor_cmd missing)")
-    t0 = test_start(streams, _run_id(out))
+    t0 = test_start(streams, epoch_run(out / "services" / "epoch.json"))
     tp = streams["predicted"]["t"]
     logged = np.unique(tp[(tp >= t0 - 1e-9) & (tp < t0 + config.run.duration - 1e-9)])
     # the loop's grid, whole: a sample lost on the way to the log (a dropped message, a

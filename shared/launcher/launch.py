@@ -238,7 +238,6 @@ class Launcher:
         self.verdict: list[str] = []
         self._control_pub: Any = None
         self._control_lock = threading.Lock()
-        self.stopped_session = False
         self.t_end = math.nan  # test time the test ended at (the stop or e-stop)
         self.overruns: dict[str, dict[str, Any]] = {}  # the loops' overruns in the test
         self.epoch = math.inf  # the rig clock's epoch, once chosen (_orchestrate)
@@ -453,7 +452,7 @@ class Launcher:
         out: dict[str, dict[str, Any]] = {}
         session = getattr(self, "session", None)
         for name in self.dep.all_services():
-            if session is None or self.stopped_session:
+            if session is None or self._control_pub is None:  # not open, or closing
                 out[name] = {"state": "-"}
                 continue
             try:
@@ -558,7 +557,6 @@ class Launcher:
                 congestion_control=zenoh.CongestionControl.BLOCK, express=True,
             )
             self._control_pub = control
-            self.stopped_session = False
             if self.console is not None:
                 self.console.attach(session, self.dep.rig)
             # the other hosts' launchers end their services when this one goes
@@ -656,7 +654,6 @@ class Launcher:
                     signal.signal(sig, handler)
                 if self.status_line:
                     sys.stderr.write("\n")
-                self.stopped_session = True
                 with self._control_lock:
                     self._control_pub = None
                 if self.console is not None:
@@ -1108,25 +1105,18 @@ def _linger(launcher: Launcher, console: Any, code: int) -> None:
 def _outputs(launcher: Launcher, out: Path, config: Config, name: str, code: int, args: Any,
              dep: Deployment) -> int:
     """The report and the summary after a launch: the exit code."""
-    from rthm.results import anomalies
-    from rthm.results.output import summary_lines, write_run
-
     launcher.phase = "writing the report"
     if code != 0 or (launcher.early_stop is not None and launcher.t0 < math.inf):
         code = _report_incomplete(launcher, out, config, name, code, report=not args.no_report)
         launcher.phase = "ended"
         return code
     result = collect(out, config, name)
-    _add_host_steal(launcher, result, config.run.duration)
-    if launcher.overruns:
-        result.kpis["overruns"] = launcher.overruns
-    report = write_run(result, out, report=not args.no_report)
-    launcher.report_name = report.name if report is not None else ""
-    launcher.verdict = summary_lines(result.kpis, anomalies.of_result(result))
+    report = _write_outputs(launcher, result, out, config.run.duration,
+                            report=not args.no_report)
     launcher.phase = "ended"
     print(f"case {name} ({config.run.mode}, {config.run.duration:g} s) distributed on "
           f"{', '.join(dep.hosts)} -> {out}")
-    for line in summary_lines(result.kpis, anomalies.of_result(result)):
+    for line in launcher.verdict:
         print(line)
     if "latency" in result.kpis:
         lat = result.kpis["latency"]
@@ -1179,8 +1169,6 @@ def _report_incomplete(launcher: Launcher, out: Path, config: Config, name: str,
                        *, report: bool) -> int:
     """After a test a fault ended: the report of what was logged, marked incomplete (the
     cause and the rig time it ended at). ``code`` is returned whatever happens here."""
-    from rthm.results.output import write_run
-
     cause = launcher.problem or (launcher.early_stop if launcher.t0 < math.inf else None)
     if cause is None:
         return code  # it never started: there is nothing to report
@@ -1194,23 +1182,32 @@ def _report_incomplete(launcher: Launcher, out: Path, config: Config, name: str,
                      f"of it, too little was logged to judge ({exc})")
         return code
     result.kpis["ended"] = ended
-    _add_host_steal(launcher, result, short.duration)
-    if launcher.overruns:
-        result.kpis["overruns"] = launcher.overruns
     try:
-        path = write_run(result, out, report=report)
+        path = _write_outputs(launcher, result, out, short.duration, report=report)
     except (ValueError, OSError) as exc:
         launcher.say(f"incomplete run ({cause}, at t = {launcher.ended_at:.2f} s); its report "
                      f"could not be written ({exc})")
         return code
-    from rthm.results import anomalies
-    from rthm.results.output import summary_lines
-
-    launcher.report_name = path.name if path is not None else ""
-    launcher.verdict = summary_lines(result.kpis, anomalies.of_result(result))
     launcher.say(f"incomplete run ({cause}, at t = {launcher.ended_at:.2f} s): report of the "
                  f"data up to then: {path or out}")
     return code
+
+
+def _write_outputs(launcher: Launcher, result: Any, out: Path, duration: float, *,
+                   report: bool) -> Path | None:
+    """A launch's run folder: the host's stolen CPU time and the loops' overruns into the
+    KPIs, then every output (the report's path, or None); the console's report link and
+    verdict lines set (the summary, printed once from them)."""
+    from rthm.results import anomalies
+    from rthm.results.output import summary_lines, write_run
+
+    _add_host_steal(launcher, result, duration)
+    if launcher.overruns:
+        result.kpis["overruns"] = launcher.overruns
+    path = write_run(result, out, report=report)
+    launcher.report_name = path.name if path is not None else ""
+    launcher.verdict = summary_lines(result.kpis, anomalies.of_result(result))
+    return path
 
 
 def _add_host_steal(launcher: Launcher, result: Any, duration: float) -> None:

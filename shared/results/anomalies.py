@@ -107,21 +107,30 @@ def find(signals: Mapping[str, np.ndarray], kpis: Mapping[str, Any],
     return found
 
 
-def force_error(result: RunResult) -> np.ndarray | None:
-    """force_ref − the measured force low-passed at :data:`FORCE_CUTOFF` (12.1), or None."""
+def _force_rate(result: RunResult) -> float | None:
+    """The sample rate [Hz] when the run's force error can be formed, else None: the
+    reference and the measurement logged, 16 samples or more (the low-pass needs them), no
+    gap in the measurement (it would smear)."""
     sig = result.signals
     if "force_ref" not in sig or "force_meas" not in sig:
         return None
-    t = np.asarray(sig["t"], dtype=float)
-    steps = np.diff(t)
+    steps = np.diff(np.asarray(sig["t"], dtype=float))
     steps = steps[np.isfinite(steps) & (steps > 0)]
     meas = np.asarray(sig["force_meas"], dtype=float)
     if steps.size == 0 or meas.size < 16 or not np.isfinite(meas).all():
-        return None  # the low-pass needs 16 samples; a gap would smear it
-    fs = 1.0 / float(np.median(steps))
+        return None
+    return 1.0 / float(np.median(steps))
+
+
+def force_error(result: RunResult) -> np.ndarray | None:
+    """force_ref − the measured force low-passed at :data:`FORCE_CUTOFF` (12.1), or None."""
+    fs = _force_rate(result)
+    if fs is None:
+        return None
+    meas = np.asarray(result.signals["force_meas"], dtype=float)
     lp = meas if fs / 2.0 <= FORCE_CUTOFF else np.asarray(
         lowpass(meas, fs, cutoff=FORCE_CUTOFF, order=4), dtype=float)
-    return np.asarray(sig["force_ref"], dtype=float) - lp
+    return np.asarray(result.signals["force_ref"], dtype=float) - lp
 
 
 def of_result(result: RunResult) -> list[dict[str, Any]]:
@@ -140,6 +149,6 @@ def checked(result: RunResult) -> list[str]:
         out.append("loop overruns")
     if "latency" in sig and np.isfinite(np.asarray(sig["latency"], dtype=float)).any():
         out.append("loop-latency spikes")
-    if force_error(result) is not None:
+    if _force_rate(result) is not None:
         out.append("force-error spikes")
     return out

@@ -252,10 +252,8 @@ class NumericalSubstructure:
                                       t_sample - t0)
         t_model = t_sample - t0 + horizon_sub
         F_ext = self.load(t_model)
-        # the first step: one, or as many as the test's samples so far (a start that came
-        # after its first sample had been held)
-        steps = max(1, round((t_sample - t0) / self.period) + 1) if self.last_t is None \
-            else max(1, round((t_sample - self.last_t) / self.period))
+        steps = 1 if self.last_t is None else max(1, round((t_sample - self.last_t) /
+                                                            self.period))
         u = np.array([self.scale.force(F_ext), self.scale.length(x_pred), self.g])
         y = np.zeros(1)
         x_N = self.position()
@@ -265,7 +263,6 @@ class NumericalSubstructure:
                 before = np.array([self.scale.force(self.load(k * self.period)),
                                    self.scale.length(x_pred), self.g])
                 self.x, _ = self.model.step(self.x, before)
-            steps = 1
         for _ in range(steps):
             x_N = self.position()  # the state the output comes from
             self.x, y = self.model.step(self.x, u)

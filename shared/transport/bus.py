@@ -187,17 +187,30 @@ def write_epoch(path: Path, epoch: float, run: str) -> None:
     os.replace(tmp, path)
 
 
+def _epoch_entries(path: Path) -> tuple[float, str] | None:
+    """(epoch, run) of an epoch file, typed; None if it is missing or malformed."""
+    try:
+        data = json.loads(path.read_text())
+        epoch, run = data["epoch"], data["run"]
+    except (OSError, ValueError, TypeError, KeyError):
+        return None
+    return (epoch, run) if isinstance(epoch, float) and isinstance(run, str) else None
+
+
 def read_epoch(path: Path, run: str) -> float | None:
     """The epoch in ``path`` if it is there, of run ``run`` ("" takes any), and a positive
     finite CLOCK_MONOTONIC time; else None."""
-    try:
-        data = json.loads(path.read_text())
-        epoch, theirs = data["epoch"], data["run"]
-    except (OSError, ValueError, TypeError, KeyError):
+    entries = _epoch_entries(path)
+    if entries is None or (run and entries[1] != run):
         return None
-    if not isinstance(epoch, float) or not isinstance(theirs, str) or (run and theirs != run):
-        return None
+    epoch = entries[0]
     return epoch if math.isfinite(epoch) and epoch > 0.0 else None
+
+
+def epoch_run(path: Path) -> str:
+    """The run id an epoch file names ("" if it is missing or malformed)."""
+    entries = _epoch_entries(path)
+    return entries[1] if entries is not None else ""
 
 
 class RigClock:
