@@ -60,9 +60,13 @@ class RigService(Service):
         else:
             self.publisher("drive")
         self.publisher("actuator")
-        self.delay_meter = ActuatorDelayEstimator(initial=min(c.predictor.horizon, 0.2))
+        # with the motor's identified lag: read-backs locked to the hold (9600 baud) are read
+        # through it (rthm.blocks.actuator_delay)
+        self.delay_meter = ActuatorDelayEstimator(initial=min(c.predictor.horizon, 0.2),
+                                                  lag=c.rig.motor_lag)
         self._delay_published = -math.inf
         self._position_t = -math.inf
+        self._fed = -math.inf  # acknowledgement time of the last target fed to the meter
         try:
             self.backend.configure()
         except BackendError as exc:
@@ -121,11 +125,18 @@ class RigService(Service):
             drive = self.backend.drive()
             if self.hardware.backend == "virtual":  # the frame's motor angle is the one at t
                 meter.position(t, position)
-            elif drive is not None and drive["position_t"] > self._position_t:
-                # hardware: the read-back at the instant the controller took it (none before
-                # the first acknowledged target; the frame's angle is an older POS)
-                self._position_t = drive["position_t"]
-                meter.position(drive["position_t"], drive["position"])
+            elif drive is not None:
+                if drive["acknowledged"] > self._fed:
+                    # hardware: a target the controller took (the line may carry fewer than
+                    # the loop sends), from the sample it was computed from
+                    self._fed = drive["acknowledged"]
+                    meter.command(self._sample_of.get(drive["t_cmd"], drive["t_cmd"]),
+                                  drive["target"], drive["acknowledged"])
+                if drive["position_t"] > self._position_t:
+                    # the read-back at the instant the controller took it (none before the
+                    # first acknowledged target; the frame's angle is an older POS)
+                    self._position_t = drive["position_t"]
+                    meter.position(drive["position_t"], drive["position"])
         est = meter.update(t)
         if t - self._delay_published >= self.ACTUATOR_PERIOD:
             self._delay_published = t
@@ -192,7 +203,8 @@ class RigService(Service):
                 self.delay_meter.reset()  # the angle no longer follows the targets
             if cmd["enabled"]:
                 backend.write(cmd["angle"], arrived)
-                self.delay_meter.command(cmd["t"], cmd["angle"])
+                if self.hardware.backend == "virtual":  # the virtual drive takes it now
+                    self.delay_meter.command(cmd["t"], cmd["angle"], arrived)
                 self._sample_of[arrived] = cmd["t"]
                 if len(self._sample_of) > 64:
                     del self._sample_of[next(iter(self._sample_of))]

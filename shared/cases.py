@@ -26,8 +26,8 @@ class Case:
 def _case(name: str, summary: str, **overrides: Any) -> Case:
     """A built-in case. One that names its horizon types it in: the built-in cases reproduce
     the thesis' figures, made with its hand-tuned h (12.3.1). (On the virtual rig the measured
-    actuator delay, 47 ms, puts the physical mode at the edge of stability, where the thesis'
-    46 ms leaves it a damping ratio of about 0.02: docs/hardware.md, "The actuator's delay".)
+    actuator delay is the thesis' 46 ms; 0.75 ms more puts the physical mode at the edge of
+    stability: docs/hardware.md, "The actuator's delay".)
     A case of your own measures it (``predictor.horizon_source``, default ``measured``)."""
     if "predictor__horizon" in overrides:
         overrides.setdefault("predictor__horizon_source", "typed")

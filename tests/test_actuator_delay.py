@@ -88,6 +88,84 @@ def test_the_estimate_is_the_phase_delay_of_hold_dead_time_and_lag(dead: float,
     assert est.state.delay == pytest.approx(want, abs=0.0005), (est.state, want)
 
 
+def locked_experiment(*, dead: float, every: int,
+                      runs: list[tuple[float, float | None]]) -> list[float]:
+    """Targets every 20 ms, of which every ``every``-th goes to the drive (a line that carries
+    fewer), each taken 4 ms (+ up to 3 ms of jitter) after its sample and held; the motor
+    (dead time, 13 ms lag: scipy's lsim) read back once a hold, ``phase`` after the target was
+    taken, by an estimator given ``lag``, for each (phase, lag) of ``runs``. Returns each
+    estimate's error against the closed form of the held line: the hold's mean age + the
+    dead time + the lag's phase delay at W."""
+    T, tau, duration = 0.02, 0.013, 9.0
+    rng = np.random.default_rng(2)
+    tk = np.arange(0.0, duration, T)[::every]
+    cmd = 0.3 * np.sin(W * tk)
+    taken = tk + 0.004 + rng.uniform(0.0, 0.003, tk.size)
+    fine = np.arange(0.0, duration, 2e-4)
+    idx = np.searchsorted(taken, fine - dead, side="right") - 1
+    held = np.where(idx >= 0, cmd[np.maximum(idx, 0)], 0.0)
+    _, motor, _ = signal.lsim(([1.0], [tau, 1.0]), held, fine)
+    h = np.diff(taken)
+    want = float(np.sum(h * (taken[:-1] - tk[:-1] + h / 2)) / h.sum()) + dead + \
+        math.atan(W * tau) / W
+    errors = []
+    for phase, lag in runs:
+        est = ActuatorDelayEstimator(initial=0.0, lag=lag)
+        for t, c, a in zip(tk, cmd, taken, strict=True):
+            est.command(float(t), float(c), float(a))
+        for a in taken + dead + phase:
+            if a < duration:
+                est.position(float(a), float(np.interp(a, fine, motor)))
+                est.update(float(a))
+        assert est.state.valid >= 5
+        assert est.locked  # one read-back a hold, at one point of it
+        errors.append(est.state.delay - want)
+    return errors
+
+
+@pytest.mark.parametrize("every", [1, 2])
+@pytest.mark.parametrize("dead", [0.010, 0.019, 0.030])
+def test_read_backs_locked_to_the_hold_are_read_through_the_lag(dead: float,
+                                                                 every: int) -> None:
+    """One read-back a hold, always at one point of it (9600 baud: one LA + M + POS batch
+    every 40 ms; MIL: the motor read at the ticks): the hold model with the motor's lag is
+    within 0.3 ms of the closed form at every phase, where the plain model is off by up to
+    half a hold."""
+    phases = (0.0, 0.006, 0.013)
+    plain = locked_experiment(dead=dead, every=every, runs=[(p, None) for p in phases])
+    held = locked_experiment(dead=dead, every=every, runs=[(p, 0.013) for p in phases])
+    assert max(abs(e) for e in held) < 0.0003, held
+    assert max(abs(e) for e in plain) > 0.0008, plain  # what the hold model is for
+
+
+def test_read_backs_spread_over_the_hold_use_the_plain_model_and_no_lag() -> None:
+    """Spread read-backs need no lag: with a lag 3 ms off the estimate is the same."""
+    T, transport, dead = 0.02, 0.004, 0.019
+    tk, cmd, motor = simulated_motor(period=T, transport=transport, dead=dead, lag=0.013,
+                                     duration=12.0)
+    fine = np.arange(0.0, 12.0, 1e-4)
+    reads = np.cumsum(np.random.default_rng(1).uniform(0.005, 0.015, 3000))
+    results = []
+    for lag in (None, 0.013, 0.010):
+        est = ActuatorDelayEstimator(initial=0.0, lag=lag)
+        for t, c in zip(tk, cmd, strict=True):
+            est.command(float(t), float(c), float(t + transport))
+        for t in reads[reads < 12.0]:
+            est.position(float(t), float(np.interp(t, fine, motor)))
+            est.update(float(t))
+        assert not est.locked
+        results.append(est.state.delay)
+    want = equivalent_delay(period=T, transport=transport, dead=dead, lag=0.013)
+    assert results[0] == pytest.approx(want, abs=0.0005)
+    assert results[1] == results[2] == results[0]
+
+
+@pytest.mark.parametrize("lag", [-0.001, 1.0, math.nan])
+def test_a_bad_lag_is_refused(lag: float) -> None:
+    with pytest.raises(ValueError, match="lag"):
+        ActuatorDelayEstimator(initial=0.046, lag=lag)
+
+
 def test_too_little_motion_teaches_nothing_and_keeps_the_typed_horizon() -> None:
     est = ActuatorDelayEstimator(initial=0.046)
     for k in range(600):
@@ -168,9 +246,12 @@ def test_mil_measures_the_virtual_rigs_delay_and_the_horizon_follows_it(dead: fl
     want = cfg.loop.period / 2 + cfg.loop.computation_delay + dead + \
         math.atan(w * cfg.rig.motor_lag) / w
     got = result.kpis["actuator_delay"]
-    # MIL reads the motor at the ticks only, always at one phase of each target's hold, and
-    # the rig integrates at rig.dt = 1 ms: the continuous closed form within the 2 ms the
-    # hardware estimate is held to (+0.2, +1.5 and -1.0 ms at 10, 19 and 30 ms)
+    # MIL reads the motor at the ticks only, always at one phase of each target's hold: the
+    # hold model reads it through the motor's lag. The closed form is for a linear motor;
+    # this loop's limit cycle at the physical mode drives the motor near and into its speed
+    # limit (5 rad/s), which the closed form leaves out: +0.7, +0.5 and -0.0 ms at 10, 19 and
+    # 30 ms, within the 2 ms the hardware estimate is held to (the plain model: +0.2, +1.5,
+    # -1.0 ms)
     assert got["delay"] == pytest.approx(want, abs=0.002), (got, want)
     horizon = result.signals["horizon"]
     assert horizon[-1] == pytest.approx(got["delay"], abs=1e-4)  # the local path uses it
@@ -246,17 +327,11 @@ def sine_phase(t: np.ndarray, x: np.ndarray) -> float:
     return math.atan2(b, a)
 
 
-SYNCHRONOUS = pytest.mark.xfail(
-    reason="9600 baud: the line carries one LA + M + POS batch every 40 ms and no POS of its "
-    "own, so every read-back falls at one phase of the target's hold and sees the motor at "
-    "one point of its step response; with a 30 ms dead time that phase puts the estimate "
-    "+1.9 to +2.2 ms off the truth (10 and 19 ms: +0.4 and -1.4 ms)", strict=False)
-
-
 def emulated_experiment(baud: int, dead: float) -> dict[str, float]:
     """A 20 ms loop sends a 0.5 Hz sine through the FAULHABER driver to the emulator, as the
-    rig service does, and feeds the estimator as the rig service does (targets at their
-    sample time, POS read-backs at the instant the controller took them; from 57600 baud
+    rig service does, and feeds the estimator as the rig service does (the targets the line
+    carried, at their sample time and their acknowledgement, through the hold model with the
+    motor's lag; POS read-backs at the instant the controller took them; from 57600 baud
     the backend puts a POS of its own between the targets). Returns the estimate, the true
     equivalent delay (the phase of the emulator's motor angle against the commands), and the
     backend's count of its own POS exchanges."""
@@ -267,7 +342,7 @@ def emulated_experiment(baud: int, dead: float) -> dict[str, float]:
     config = dataclasses.replace(config, rig=dataclasses.replace(config.rig,
                                                                  motor_dead_time=dead))
     T, duration, amplitude = 0.02, EXPERIMENT, 0.3
-    est = ActuatorDelayEstimator(initial=0.046)
+    est = ActuatorDelayEstimator(initial=0.046, lag=config.rig.motor_lag)
     commands: list[tuple[float, float]] = []
     with EmulatedRig(config, HardwareConfig(motor_baudrate=baud), seed=4, line_time=True,
                      attached=False, truth_every=1) as rig:
@@ -277,22 +352,29 @@ def emulated_experiment(baud: int, dead: float) -> dict[str, float]:
             rest = backend.read(time.monotonic()).motor_position
             backend.activate()
             start = next_tick = time.monotonic()
-            seen = -math.inf
+            seen = taken = -math.inf
+
+            def poll() -> None:  # what the rig service takes from the drive at each tick
+                nonlocal seen, taken
+                backend.read(time.monotonic())
+                drive = backend.drive()
+                if drive is not None and drive["acknowledged"] > taken:
+                    taken = drive["acknowledged"]  # the targets the line carried
+                    est.command(drive["t_cmd"], drive["target"], taken)
+                if drive is not None and drive["position_t"] > seen:
+                    seen = drive["position_t"]
+                    est.position(drive["position_t"], drive["position"])
+
             while next_tick < start + duration:
                 next_tick += T
                 while time.monotonic() < next_tick:  # the rig service's 1 ms poll
-                    backend.read(time.monotonic())
+                    poll()
                     time.sleep(0.001)
                 t = next_tick
                 angle = rest + amplitude * math.sin(W * (t - start))
                 backend.write(angle, t)
                 commands.append((t, angle))
-                est.command(t, angle)
-                backend.read(time.monotonic())
-                drive = backend.drive()
-                if drive is not None and drive["position_t"] > seen:
-                    seen = drive["position_t"]
-                    est.position(drive["position_t"], drive["position"])
+                poll()
                 est.update(t)
             backend.deactivate()
             lone = backend.counters["positions"]
@@ -387,7 +469,5 @@ def test_on_the_emulated_hardware_the_estimate_follows_the_truth() -> None:
     (115200, 0.010), (115200, 0.019), (115200, 0.030), (57600, 0.019),
     (9600, 0.010), (9600, 0.019), (9600, 0.030)])
 def test_on_the_emulated_hardware_the_estimate_is_within_2_ms_of_the_truth(
-        baud: int, dead: float, request: pytest.FixtureRequest) -> None:
-    if baud == 9600 and dead == 0.030:
-        request.applymarker(SYNCHRONOUS)
+        baud: int, dead: float) -> None:
     check_experiment(baud, dead, 0.002, PAIRS, _DONE["bench"])

@@ -12,7 +12,24 @@ back against the time it was sampled at, and every ``every`` seconds finds the s
 best aligns the two over the last ``window`` seconds: the maximum of the normalised
 cross-correlation of the detrended read-back θ_M(t_j) with the command θ_cmd(t_j − D), on a
 grid of ``resolution`` refined by a parabola through the peak. For a narrow-band motion (the
-decay at the physical mode, a sine load) that is the phase delay at its frequency. A window
+decay at the physical mode, a sine load) that is the phase delay at its frequency.
+
+That plain model needs read-backs spread over each target's hold. Read-backs locked to one
+point of the hold (a line that carries one ``LA`` + ``M`` + ``POS`` batch and nothing else, as
+at 9600 baud, or a loop that reads the motor at its own ticks) see the motor at one point of
+its step response every time, which moves the plain estimate by up to ±H/2 for a hold H (up
+to 8 ms with 40 ms holds). Given the motor's identified lag τ (``lag``: ``rig.motor_lag``,
+from ``rthm identify motor-step``), such windows (``locked``: the read-backs' mean resultant
+length on the hold's circle) are read with the hold model instead: the targets the drive
+took, each held from the time ``a_k`` it took it, through the lag τ, d later, fitted to the
+read-backs by the same search over d; the published delay is then
+
+    D = d + Σ H_k·(a_k − t_k + H_k/2) / Σ H_k + atan(ωτ)/ω
+
+(the hold's mean age from the sample times t_k, with the zero-order hold's exact ωH/2 of
+phase, and the lag's phase delay at the window's frequency ω = rms(dθ/dt)/rms(θ)). A lag
+identified δτ off moves it by about δτ to 2δτ; with read-backs spread over the hold the plain
+model needs no τ and is used. A window
 with too little motion (``min_motion``), a poor fit (``min_correlation``) or a gain off one
 (``max_gain_error``: a speed-limited or slack motor) gives no estimate;
 the published one is ``initial`` (the typed-in horizon) until the first window is accepted,
@@ -27,6 +44,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -48,6 +66,8 @@ class ActuatorDelayParams:
     max_gain_error: float = 0.03  # a position servo's angle follows its target one to one:
     # a window whose best-fit gain is further from 1 (speed-limited, slack) is refused
     median: int = 5  # window estimates in the running median
+    locked: float = 0.8  # read-backs this locked to the hold (see _phase_locked) are read
+    # with the hold model, given the motor's lag
     max_rate: float = 0.01  # largest change of the published estimate per second [s/s]
 
     def __post_init__(self) -> None:
@@ -85,29 +105,40 @@ class ActuatorDelayEstimator:
 
     initial: float
     params: ActuatorDelayParams = field(default_factory=ActuatorDelayParams)
+    lag: float | None = None  # the motor's identified first-order lag τ [s]: the hold model
+
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.initial) and 0 <= self.initial <= self.params.max_delay):
             raise ValueError(f"actuator delay: initial must be in [0, {self.params.max_delay}]"
                              f" s (got {self.initial!r})")
         p = self.params
+        if self.lag is not None and not (math.isfinite(self.lag) and 0 <= self.lag < 1):
+            raise ValueError(f"actuator delay: lag must be in [0, 1) s (got {self.lag!r})")
         self._cmd_t: deque[float] = deque()
         self._cmd: deque[float] = deque()
+        self._cmd_a: deque[float] = deque()  # when the drive took each target
         self._pos_t: deque[float] = deque()
         self._pos: deque[float] = deque()
         self._raw: deque[float] = deque(maxlen=p.median)
         self._next = -math.inf
+        self.locked = False  # the last window's read-backs were locked to the hold
         self._last_t = math.nan
         self._started = False  # a measurement has replaced ``initial``
         self._median_of, self._median = -1, math.nan
         self.state = DelayEstimate(delay=self.initial, raw=math.nan, correlation=math.nan,
                                    valid=0, rejected=0)
 
-    def command(self, t: float, angle: float) -> None:
-        """A target the drive was sent, computed from the sample at ``t``."""
-        if math.isfinite(t) and math.isfinite(angle) and (not self._cmd_t or t > self._cmd_t[-1]):
+    def command(self, t: float, angle: float, applied: float | None = None) -> None:
+        """A target the drive was sent, computed from the sample at ``t``, which the drive
+        took at ``applied`` (default ``t``; a constant offset of it does not matter, its
+        changes from target to target do)."""
+        a = t if applied is None else applied
+        if math.isfinite(t) and math.isfinite(angle) and math.isfinite(a) and (
+                not self._cmd_t or (t > self._cmd_t[-1] and a >= self._cmd_a[-1])):
             self._cmd_t.append(t)
             self._cmd.append(angle)
+            self._cmd_a.append(a)
 
     def position(self, t: float, angle: float) -> None:
         """The motor angle read back, as it was at ``t``."""
@@ -118,7 +149,7 @@ class ActuatorDelayEstimator:
 
     def reset(self) -> None:
         """Forget the history (the drive was disabled: its angle no longer follows)."""
-        for q in (self._cmd_t, self._cmd, self._pos_t, self._pos):
+        for q in (self._cmd_t, self._cmd, self._cmd_a, self._pos_t, self._pos):
             q.clear()
 
     def update(self, now: float) -> DelayEstimate:
@@ -128,6 +159,7 @@ class ActuatorDelayEstimator:
         while self._cmd_t and self._cmd_t[0] < horizon:
             self._cmd_t.popleft()
             self._cmd.popleft()
+            self._cmd_a.popleft()
         while self._pos_t and self._pos_t[0] < now - p.window:
             self._pos_t.popleft()
             self._pos.popleft()
@@ -159,21 +191,28 @@ class ActuatorDelayEstimator:
         p = self.params
         if len(self._pos_t) < 20 or len(self._cmd_t) < 20:
             return math.nan, math.nan
-        tc, xc = np.asarray(self._cmd_t), np.asarray(self._cmd)
+        tc, xc, ta = np.asarray(self._cmd_t), np.asarray(self._cmd), np.asarray(self._cmd_a)
         tp, xp = np.asarray(self._pos_t), np.asarray(self._pos)
         # read-back samples whose commands cover every shift searched
-        keep = (tp - p.max_delay >= tc[0]) & (tp <= tc[-1])
+        keep = (tp - p.max_delay >= ta[0]) & (tp <= ta[-1])
         tp, xp = tp[keep], xp[keep]
         if tp.size < 20 or tp[-1] - tp[0] < p.window / 2:
             return math.nan, math.nan
+        self.locked = _phase_locked(ta, tp) > p.locked
+        if self.lag is None or not self.locked:  # the plain model: the command D later
+            model, added = (lambda u: np.interp(u, tc, xc)), 0.0
+        else:  # the hold model: the lagged staircase, d after the drive took each target
+            model, added = _held(ta, xc, self.lag), _hold_delay(tc, ta, xc, self.lag)
+            if not math.isfinite(added):
+                return math.nan, math.nan
         y = _detrend(tp, xp)
         if float(np.sqrt(np.mean(y * y))) < p.min_motion:
             return math.nan, math.nan
         yy = math.sqrt(float(y @ y))
 
         def correlation(shifts: np.ndarray) -> np.ndarray:
-            # θ_cmd(t_j − D) for every D (rows) and read-back time t_j (columns)
-            X = np.interp((tp[None, :] - shifts[:, None]).ravel(), tc, xc)
+            # the model's angle at t_j − D for every D (rows) and read-back time t_j (columns)
+            X = model((tp[None, :] - shifts[:, None]).ravel())
             X = _detrend_rows(tp, X.reshape(shifts.size, -1))
             norm = np.sqrt(np.sum(X * X, axis=1)) * yy
             return np.asarray((X @ y) / np.where(norm > 0, norm, np.inf))
@@ -189,18 +228,72 @@ class ActuatorDelayEstimator:
         best = float(corr[i])
         if best < p.min_correlation:
             return math.nan, best  # a poor fit: the motor does not follow its command
-        x = np.interp(tp - fine[i], tc, xc)
-        x = _detrend(tp, x)
+        x = _detrend(tp, model(tp - fine[i]))
         gain = float(x @ y) / float(x @ x) if float(x @ x) > 0 else math.nan
         if not abs(gain - 1.0) <= p.max_gain_error:
             return math.nan, best  # it follows, but not one to one: saturated or slack
         if i == 0 or i == fine.size - 1:
-            return float(fine[i]), best
+            return float(fine[i]) + added, best
         # the parabola through the peak and its neighbours
         c0, c1, c2 = corr[i - 1], corr[i], corr[i + 1]
         denom = c0 - 2 * c1 + c2
         offset = 0.5 * (c0 - c2) / denom if denom < 0 else 0.0
-        return float(fine[i] + offset * p.resolution), best
+        return float(fine[i] + offset * p.resolution) + added, best
+
+
+def _phase_locked(ta: np.ndarray, tp: np.ndarray) -> float:
+    """How locked the read-backs ``tp`` are to the hold of the targets taken at ``ta``: the
+    mean resultant length |mean(exp(2πi·s_j))| of each one's place s_j ∈ [0, 1) in its hold
+    (1: every read-back at one point of the hold; 0: spread over it)."""
+    k = np.searchsorted(ta, tp, side="right") - 1
+    ok = (k >= 0) & (k + 1 < ta.size)
+    t, k = tp[ok], k[ok]
+    hold = ta[k + 1] - ta[k]
+    ok = hold > 0
+    if not np.any(ok):
+        return 0.0
+    s = (t[ok] - ta[k[ok]]) / hold[ok]
+    return float(abs(np.mean(np.exp(2j * math.pi * s))))
+
+
+def _held(ta: np.ndarray, xc: np.ndarray, lag: float) -> Callable[[np.ndarray], np.ndarray]:
+    """The angle of a first-order lag τ driven by the staircase of targets ``xc`` taken at
+    ``ta``, as a function of time (exact between the steps; at rest on the first target before
+    it): y(a_k + s) = c_k + (y(a_k) − c_k)·exp(−s/τ), 0 ≤ s < a_{k+1} − a_k."""
+    at = np.empty_like(xc)  # y(a_k)
+    at[0] = xc[0]
+    if lag > 0:
+        decay = np.exp(-np.diff(ta) / lag)
+        for k in range(xc.size - 1):
+            at[k + 1] = xc[k] + (at[k] - xc[k]) * decay[k]
+    else:
+        at[1:] = xc[:-1]
+
+    def angle(u: np.ndarray) -> np.ndarray:
+        k = np.clip(np.searchsorted(ta, u, side="right") - 1, 0, xc.size - 1)
+        if lag <= 0:
+            return np.asarray(xc[k])
+        s = np.maximum(u - ta[k], 0.0)
+        return np.asarray(xc[k] + (at[k] - xc[k]) * np.exp(-s / lag))
+
+    return angle
+
+
+def _hold_delay(tc: np.ndarray, ta: np.ndarray, xc: np.ndarray, lag: float) -> float:
+    """The phase delay, relative to the targets' sample times ``tc``, of their staircase taken
+    at ``ta`` and lagged by τ: the hold's mean age Σ H_k·(a_k − t_k + H_k/2) / Σ H_k (the
+    zero-order hold's ωH/2 of phase, exact at every frequency) plus atan(ωτ)/ω at the motion's
+    frequency ω = rms(dθ/dt) / rms(θ), both over the window. NaN: no hold to measure."""
+    hold = np.diff(ta)
+    if hold.size == 0 or not float(hold.sum()) > 0:
+        return math.nan
+    age = float(np.sum(hold * (ta[:-1] - tc[:-1] + hold / 2)) / hold.sum())
+    if lag <= 0:
+        return age
+    x = _detrend(tc, xc)
+    rate = np.diff(x) / np.maximum(np.diff(tc), 1e-9)
+    w = math.sqrt(float(np.mean(rate * rate)) / max(float(np.mean(x * x)), 1e-300))
+    return age + (math.atan(w * lag) / w if w > 0 else lag)
 
 
 def _detrend(t: np.ndarray, x: np.ndarray) -> np.ndarray:

@@ -309,7 +309,8 @@ class SerialBackend:
         self.position_t = -math.inf  # rig time of that read-back
         self._target: tuple[float, float] | None = None  # (angle, t) waiting for the line
         self._in_flight: tuple[float, float] | None = None  # (angle, t) on the line
-        self._acknowledged: tuple[float, float] | None = None  # (t of the command, ack time)
+        # (t of the command, ack time, the target's angle)
+        self._acknowledged: tuple[float, float, float] | None = None
         self.counters = {"targets": 0, "sent": 0, "replaced": 0, "refused": 0, "positions": 0}
         self.disabled_on_error = True  # False: the last DI could not be written
         self._polled = -math.inf  # when POS was last read while the drive was off
@@ -393,7 +394,8 @@ class SerialBackend:
                 self.position, self.position_t = angle, self.clock(motor.read_back_sampled)
             if not motor.busy and self._in_flight is not None:
                 if math.isfinite(motor.acknowledged_at):
-                    self._acknowledged = (self._in_flight[1], self.clock(motor.acknowledged_at))
+                    self._acknowledged = (self._in_flight[1], self.clock(motor.acknowledged_at),
+                                          self._in_flight[0])
                 self._in_flight = None
             if self._target is not None and self.lifecycle == "active" and not motor.busy:
                 angle, _ = self._target
@@ -472,12 +474,13 @@ class SerialBackend:
         return None  # hardware knows only what its sensors say
 
     def drive(self) -> dict[str, float] | None:
-        """The newest acknowledged target: the sample time it came from and its acknowledgement
-        on the rig clock, the line time of its batch, and the position read back."""
+        """The newest acknowledged target: its angle, the arrival time it came with and its
+        acknowledgement on the rig clock, the line time of its batch, and the position read
+        back."""
         if self._acknowledged is None or self.motor is None:
             return None
-        t_cmd, acked = self._acknowledged
-        return {"t_cmd": t_cmd, "acknowledged": acked,
+        t_cmd, acked, target = self._acknowledged
+        return {"t_cmd": t_cmd, "acknowledged": acked, "target": target,
                 "batch_time": float(getattr(self.motor, "batch_time", math.nan)),
                 "position": self.position, "position_t": self.position_t}
 

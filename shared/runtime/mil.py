@@ -133,7 +133,8 @@ def run(
     supervisor = Supervisor(c, staleness=staleness, safe_hold=safe_hold)
     # the actuator's equivalent delay, measured from commanded vs read-back motor angle (as
     # the rig service measures it); the local horizon follows it unless it is typed in
-    delay_meter = ActuatorDelayEstimator(initial=min(c.predictor.horizon, 0.2))
+    delay_meter = ActuatorDelayEstimator(initial=min(c.predictor.horizon, 0.2),
+                                         lag=c.rig.motor_lag)
     measured = c.predictor.horizon_source == "measured"
     drive_on = False
     pending = sorted(events, key=lambda e: e.t)
@@ -235,7 +236,7 @@ def run(
                 if out.enabled:
                     cmd = out.angle
                     drive.command(cmd, tk + c.loop.computation_delay)
-                    delay_meter.command(tk, cmd)
+                    delay_meter.command(tk, cmd, tk + c.loop.computation_delay)
                 elif drive_on:
                     drive.disable()  # the end of the safe sequence (DESIGN §7)
                     drive_on = False
