@@ -28,7 +28,8 @@ demo-mil: $(BIN)/.installed
 # two cores and runs at real-time priority; tests that share one run or judge the loop's
 # quality stay together: xdist_group), else one at a time; the launches over the emulator's
 # pseudo-terminals (marker pty) then run two at a time, and those whose bounds are on timing
-# (marker alone) and the console's browser tests last, one at a time.
+# or that judge a launch over the pseudo-terminals by its motion (marker alone) and the
+# console's browser tests last, one at a time.
 test: $(BIN)/.installed
 	$(BIN)/ruff check .
 	$(BIN)/mypy

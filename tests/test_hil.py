@@ -34,7 +34,11 @@ RTHM = [sys.executable, "-m", "rthm.cli"]
 # emulator's truth (tests/test_actuator_delay.py) moved by 2-4 ms beside launches: their 2 ms
 # target is a benchmark (make bench); make test runs one with a 5 ms bound, alone.
 pytestmark = [pytest.mark.zenoh, pytest.mark.pty]
-# the tests that share the module's one Case I run: one worker, one run
+# the tests that share the module's one Case I run: one worker, one run, with nothing beside
+# it (marker alone). Its x_P is judged against MIL: beside a fault test's launch (services and
+# emulator at SCHED_FIFO) the kernel's pseudo-terminal workers, of normal priority, went
+# without a turn now and then, and one CI run in six gave an NRMSE of 0.053 against 0.05
+# where this run alone gives 0.014.
 CASE_ONE = pytest.mark.xdist_group("hil-case-one")
 STARTUP = 30.0  # s: the longest wait for the services (the test starts once they are up)
 
@@ -134,6 +138,7 @@ def test_only_the_hardware_table_differs_from_the_virtual_deployment(tmp_path: P
 
 
 @CASE_ONE
+@pytest.mark.alone
 def test_case_one_runs_on_emulated_hardware(hil_run: dict[str, object]) -> None:
     run = hil_run["run"]
     assert isinstance(run, subprocess.CompletedProcess)
@@ -160,6 +165,7 @@ def test_case_one_runs_on_emulated_hardware(hil_run: dict[str, object]) -> None:
 
 
 @CASE_ONE
+@pytest.mark.alone
 def test_hil_agrees_with_mil_at_the_measured_delays(hil_run: dict[str, object]) -> None:
     """Acceptance 1: MIL on the same rig parameters, with the loop latency and the command
     delay the run measured, gives the same physical mass motion (x_P NRMSE < 5 %)."""
