@@ -27,7 +27,7 @@ import logging
 import math
 import time
 
-from rthm.blocks.actuator_delay import ActuatorDelayEstimator
+from rthm.blocks.actuator_delay import ActuatorDelayEstimator, warm_up
 from rthm.cases import initial_tension
 from rthm.config import ConfigError
 from rthm.rig.hardware import VIRTUAL, BackendError, RigBackend, hardware_from_dict, open_backend
@@ -64,6 +64,7 @@ class RigService(Service):
         # through it (rthm.blocks.actuator_delay)
         self.delay_meter = ActuatorDelayEstimator(initial=min(c.predictor.horizon, 0.2),
                                                   lag=c.rig.motor_lag)
+        warm_up(c.rig.motor_lag)  # not in the loop's first window
         self._delay_published = -math.inf
         self._position_t = -math.inf
         self._fed = -math.inf  # acknowledgement time of the last target fed to the meter

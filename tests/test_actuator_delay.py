@@ -218,8 +218,29 @@ def test_the_first_measurement_replaces_the_guess_then_changes_are_rate_limited(
     assert history[-1][1] == pytest.approx(0.060, abs=2e-4)  # it got there in the end
 
 
+def test_the_search_near_the_last_shift_finds_what_the_whole_range_finds() -> None:
+    """The coarse search spans ``band`` either side of the last accepted shift (the rig loop's
+    work), and the whole range when the peak is at the band's edge: a motor 50 ms slower at
+    15 s is found as the whole search finds it, window by window."""
+    T = 0.02
+    narrow = ActuatorDelayEstimator(initial=0.0)
+    whole = ActuatorDelayEstimator(initial=0.0, params=ActuatorDelayParams(band=0.0))
+    raws: list[tuple[float, float]] = []
+    for k in range(round(30.0 / T)):
+        t = k * T
+        delay = 0.030 if t < 15.0 else 0.080
+        for est in (narrow, whole):
+            est.command(t, 0.3 * math.sin(W * t))
+            est.position(t, 0.3 * math.sin(W * (t - delay)))
+        a, b = narrow.update(t), whole.update(t)
+        raws.append((a.raw, b.raw))
+    seen = [(a, b) for a, b in raws if not (math.isnan(a) and math.isnan(b))]
+    assert seen == [(a, b) for a, b in seen if a == b]  # the same, window by window
+    assert narrow.state.delay == pytest.approx(0.080, abs=2e-4)
+
+
 @pytest.mark.parametrize("bad", [{"window": 0.0}, {"max_delay": 3.0}, {"min_correlation": 0.0},
-                                 {"median": 0}, {"every": math.nan}])
+                                 {"median": 0}, {"every": math.nan}, {"band": -0.01}])
 def test_bad_parameters_are_refused(bad: dict[str, float]) -> None:
     with pytest.raises(ValueError):
         ActuatorDelayParams(**bad)  # type: ignore[arg-type]

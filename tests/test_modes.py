@@ -255,3 +255,17 @@ def test_the_report_opens_with_the_verdict(runs: dict[str, RunResult], tmp_path:
     verdict = page.index('<div class="verdict invalid"><strong>Not valid</strong>')
     assert verdict < page.index("Validity per mode") < page.index("Key performance indicators")
     assert "limit cycle" in page[verdict:page.index("Validity per mode")]
+
+
+def test_the_summary_names_each_checkpoint_and_marks_the_ones_without_an_envelope() -> None:
+    """A short record has no envelope at its first and last checkpoints: the summary says
+    "-" there with the checkpoint's time, not "nan"."""
+    mode = {"mode": 1, "method": "free response", "judged": True, "freq": 0.5018,
+            "freq_baseline": 0.5214, "damping": 0.0196, "damping_baseline": 0.0260,
+            "checkpoints": [3.0, 6.0, 9.0], "amplitude_ratio": [None, 1.3604, math.nan],
+            "limit_cycle": False}
+    lines = summary_lines({"validity": {"verdict": "not valid", "reasons": [],
+                                        "modes": [mode]}})
+    line = next(x for x in lines if x.strip().startswith("mode 2"))
+    assert line.endswith("amplitude ratio - at 3 s, 1.36 at 6 s, - at 9 s")
+    assert "nan" not in line

@@ -59,6 +59,9 @@ class ActuatorDelayParams:
     max_delay: float = 0.2  # largest delay searched
     resolution: float = 0.0005  # fine grid of the search, refined by a parabola
     coarse: float = 0.002  # coarse grid the fine search starts from
+    band: float = 0.02  # after an accepted window, the coarse search spans this either side
+    # of its shift (the whole range again if the peak is at the band's edge): a fifth of the
+    # work, which runs in the rig's loop (0: always the whole range)
     sample_period: float = 0.01  # read-back kept at most this often (bounds the work)
     min_motion: float = 0.002  # RMS of the detrended command below which nothing is learnt
     min_correlation: float = 0.999  # a linear position servo fits to 0.99999; a speed-limited
@@ -77,6 +80,8 @@ class ActuatorDelayParams:
                 raise ValueError(f"actuator delay: {name} must be > 0 (got {value!r})")
         if not self.max_delay < self.window / 2:
             raise ValueError("actuator delay: max_delay must be under half the window")
+        if not (math.isfinite(self.band) and self.band >= 0):
+            raise ValueError("actuator delay: band must be >= 0")
         if not (math.isfinite(self.max_gain_error) and self.max_gain_error > 0):
             raise ValueError("actuator delay: max_gain_error must be > 0")
         if not 0 < self.min_correlation <= 1:
@@ -123,6 +128,7 @@ class ActuatorDelayEstimator:
         self._raw: deque[float] = deque(maxlen=p.median)
         self._next = -math.inf
         self.locked = False  # the last window's read-backs were locked to the hold
+        self._last_shift: tuple[bool, float] | None = None  # (hold model, shift) accepted
         self._last_t = math.nan
         self._started = False  # a measurement has replaced ``initial``
         self._median_of, self._median = -1, math.nan
@@ -151,6 +157,7 @@ class ActuatorDelayEstimator:
         """Forget the history (the drive was disabled: its angle no longer follows)."""
         for q in (self._cmd_t, self._cmd, self._cmd_a, self._pos_t, self._pos):
             q.clear()
+        self._last_shift = None
 
     def update(self, now: float) -> DelayEstimate:
         """The estimate at ``now``: a new window estimate every ``every`` seconds."""
@@ -199,9 +206,11 @@ class ActuatorDelayEstimator:
         if tp.size < 20 or tp[-1] - tp[0] < p.window / 2:
             return math.nan, math.nan
         self.locked = _phase_locked(ta, tp) > p.locked
-        if self.lag is None or not self.locked:  # the plain model: the command D later
+        held = self.lag is not None and self.locked
+        if not held:  # the plain model: the command D later
             model, added = (lambda u: np.interp(u, tc, xc)), 0.0
         else:  # the hold model: the lagged staircase, d after the drive took each target
+            assert self.lag is not None
             model, added = _held(ta, xc, self.lag), _hold_delay(tc, ta, xc, self.lag)
             if not math.isfinite(added):
                 return math.nan, math.nan
@@ -217,9 +226,19 @@ class ActuatorDelayEstimator:
             norm = np.sqrt(np.sum(X * X, axis=1)) * yy
             return np.asarray((X @ y) / np.where(norm > 0, norm, np.inf))
 
-        coarse = np.arange(0.0, p.max_delay + 0.5 * p.coarse, p.coarse)
+        full = np.arange(0.0, p.max_delay + 0.5 * p.coarse, p.coarse)
+        coarse = full
+        if self._last_shift is not None and self._last_shift[0] == held and p.band > 0:
+            near = np.abs(full - self._last_shift[1]) <= p.band
+            if np.count_nonzero(near) >= 3:
+                coarse = full[near]
         c = correlation(coarse)
         j = int(np.argmax(c))
+        if coarse is not full and (j == 0 or j == coarse.size - 1) \
+                and 0.0 < coarse[j] < full[-1]:
+            coarse = full  # the peak at the band's edge: the whole range
+            c = correlation(coarse)
+            j = int(np.argmax(c))
         if j == 0 or j == coarse.size - 1:
             return math.nan, float(c[j])  # the peak at the edge of the search
         fine = np.arange(coarse[j - 1], coarse[j + 1] + 0.5 * p.resolution, p.resolution)
@@ -232,13 +251,25 @@ class ActuatorDelayEstimator:
         gain = float(x @ y) / float(x @ x) if float(x @ x) > 0 else math.nan
         if not abs(gain - 1.0) <= p.max_gain_error:
             return math.nan, best  # it follows, but not one to one: saturated or slack
-        if i == 0 or i == fine.size - 1:
-            return float(fine[i]) + added, best
-        # the parabola through the peak and its neighbours
-        c0, c1, c2 = corr[i - 1], corr[i], corr[i + 1]
-        denom = c0 - 2 * c1 + c2
-        offset = 0.5 * (c0 - c2) / denom if denom < 0 else 0.0
-        return float(fine[i] + offset * p.resolution) + added, best
+        shift = float(fine[i])
+        if 0 < i < fine.size - 1:  # the parabola through the peak and its neighbours
+            c0, c1, c2 = corr[i - 1], corr[i], corr[i + 1]
+            denom = c0 - 2 * c1 + c2
+            shift += (0.5 * (c0 - c2) / denom if denom < 0 else 0.0) * p.resolution
+        self._last_shift = (held, shift)
+        return shift + added, best
+
+
+def warm_up(lag: float | None) -> None:
+    """Run a few windows of each model on a made-up motion, so that the first window of a run
+    does not pay numpy's first calls and imports (about 12 ms, against the rig loop's 1 ms)."""
+    for model_lag, spread in ((None, 0.007), (lag, 0.0)):
+        est = ActuatorDelayEstimator(initial=0.0, lag=model_lag)
+        for k in range(round(6.0 / 0.02)):
+            t = 0.02 * k
+            est.command(t, 0.1 * math.sin(3.0 * t), t)
+            est.position(t + spread * (k % 3), 0.1 * math.sin(3.0 * (t - 0.03)))
+            est.update(t)
 
 
 def _phase_locked(ta: np.ndarray, tp: np.ndarray) -> float:

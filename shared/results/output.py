@@ -342,7 +342,11 @@ def summary_lines(kpis: dict[str, Any],
         lines.append(f"  {'verdict':<34} {verdict['verdict'].upper()}")
         lines += [f"    {reason}" for reason in verdict["reasons"]]
         for m in (m for m in verdict["modes"] if m["judged"]):
-            ratios = ", ".join(f"{r:.2f}" for r in m["amplitude_ratio"])
+            # at each checkpoint; "-" where the envelope could not be formed there
+            ratios = ", ".join(
+                f"{r:.2f} at {c:g} s" if isinstance(r, int | float) and math.isfinite(r)
+                else f"- at {c:g} s" for r, c in zip(m["amplitude_ratio"], m["checkpoints"],
+                                                    strict=True))
             label = f"mode {m['mode'] + 1} ({m['method']})"
             if not math.isfinite(m["freq"]):
                 lines.append(f"  {label:<34} died out (baseline {m['freq_baseline']:.3f} Hz), "
