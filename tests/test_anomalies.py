@@ -55,6 +55,27 @@ def test_find_orders_the_kinds_and_the_summary_prints_them() -> None:
     assert found[0]["text"] == "3 period(s) overrun by the rig loop (at t = 1.50, 7.25 s)"
 
 
+def test_a_measured_delay_beyond_the_horizon_band_is_named_with_its_time() -> None:
+    """MIL on a rig whose actuator is 57 ms (30 ms dead time) with the horizon typed at 40 ±
+    10 ms: the horizon can follow the measurement to 50 ms only. A band that holds it, or a
+    typed horizon, is not an anomaly."""
+    from rthm.runtime import mil
+
+    def run(*sets: str) -> list[dict[str, object]]:
+        _, cfg = resolve("moving_sine", ["run.duration=12", "rig.motor_dead_time=0.030",
+                                         "predictor.horizon=0.040", *sets])
+        return anomalies.of_result(mil.run(cfg))
+
+    held = [a for a in run("predictor.horizon_source=measured", "predictor.horizon_band=0.01")
+            if a["kind"] == "horizon"]
+    assert len(held) == 1
+    text = str(held[0]["text"])
+    assert "band 30-50 ms" in text and "from t = 2.5 s" in text and "up to 57.0 ms" in text
+    assert not [a for a in run("predictor.horizon_source=measured") if a["kind"] == "horizon"]
+    assert not [a for a in run("predictor.horizon_source=typed", "predictor.horizon_band=0.01")
+                if a["kind"] == "horizon"]
+
+
 def test_the_substructure_holds_at_rest_before_the_start_and_counts_time_from_it() -> None:
     _, config = resolve("hybrid_case1", ["run.duration=20"])
     x_P0 = 0.244

@@ -51,7 +51,7 @@ def collect(out: Path, config: Config, case: str) -> Any:
     """Build a RunResult from the logger's MCAP file: the loop signals on the state grid."""
     from rthm.cases import initial_tension, load_signal
     from rthm.runtime.evaluate import UNITS, baseline_signals, compute_kpis
-    from rthm.runtime.loop import on_model_time
+    from rthm.runtime.loop import horizon_band, on_model_time
     from rthm.runtime.result import RunResult
 
     files = sorted((out / "log").glob("run_*.mcap"))
@@ -153,6 +153,7 @@ def collect(out: Path, config: Config, case: str) -> Any:
             "source": config.predictor.horizon_source,
             **{k: float(actuator[k][last]) for k in ("delay", "raw", "correlation")},
             **{k: int(actuator[k][last]) for k in ("windows", "rejected")},
+            "band": list(horizon_band(config.predictor.horizon, config.predictor.horizon_band)),
         }
     result.kpis["physical_state"] = "true (virtual rig)" if has_truth \
         else "estimated (x_P_hat, force ring)"

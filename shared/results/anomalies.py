@@ -1,5 +1,6 @@
 """What went wrong in a run, with its times: loop-latency spikes, force-error spikes, samples
-lost on the way to the log, and a fault that ended the run. The report and the terminal summary
+lost on the way to the log, loop overruns, a measured actuator delay the horizon could not
+follow (outside its band), and a fault that ended the run. The report and the terminal summary
 lead with these next to the validity verdict (a run can keep its modes and still have had a
 moment nobody should miss)."""
 
@@ -55,8 +56,8 @@ def force_spikes(t: np.ndarray, error: np.ndarray) -> tuple[float, list[tuple[fl
 def find(signals: Mapping[str, np.ndarray], kpis: Mapping[str, Any],
          force_error: np.ndarray | None) -> list[dict[str, Any]]:
     """Each kind of anomaly the run had: ``{"kind", "count", "text", "times"}``, the most
-    serious first (a fault that ended the run, lost samples, loop overruns, latency,
-    force)."""
+    serious first (a fault that ended the run, lost samples, loop overruns, a horizon held
+    at its band, latency, force)."""
     found: list[dict[str, Any]] = []
     t = np.asarray(signals["t"], dtype=float)
     ended = kpis.get("ended")
@@ -87,6 +88,9 @@ def find(signals: Mapping[str, np.ndarray], kpis: Mapping[str, Any],
                 found.append({"kind": "overruns", "count": int(o["count"]), "times": times,
                               "text": f"{o['count']}{'' if o.get('complete', True) else '+'} "
                                       f"period(s) overrun by the {loop} loop (at t = {listed} s)"})
+    held = horizon_held(t, signals, kpis)
+    if held is not None:
+        found.append(held)
     if "latency" in signals:
         limit, spikes = latency_spikes(t, np.asarray(signals["latency"], dtype=float))
         if spikes:
@@ -105,6 +109,32 @@ def find(signals: Mapping[str, np.ndarray], kpis: Mapping[str, Any],
                           "text": f"{len(spikes)} force-error spike(s) beyond {limit:.2f} N: "
                                   f"{listed}" + (" …" if len(spikes) > SHOWN else "")})
     return found
+
+
+def horizon_held(t: np.ndarray, signals: Mapping[str, np.ndarray],
+                 kpis: Mapping[str, Any]) -> dict[str, Any] | None:
+    """The measured actuator delay outside the band the local horizon may follow it in
+    (``predictor.horizon`` ± ``predictor.horizon_band``), with the horizon measured: the
+    horizon was held at the band's edge, short of what the rig needs. None if it was not."""
+    meter = kpis.get("actuator_delay")
+    if not isinstance(meter, Mapping) or meter.get("source") != "measured" \
+            or "actuator_delay" not in signals or len(meter.get("band") or ()) != 2:
+        return None
+    lo, hi = (float(x) for x in meter["band"])
+    delay = np.asarray(signals["actuator_delay"], dtype=float)
+    out = np.isfinite(delay) & ((delay > hi + 1e-9) | (delay < lo - 1e-9))
+    if not out.any():
+        return None
+    starts = [s for s, _ in _events(t, out, delay)]
+    step = float(np.median(np.diff(t))) if t.size > 1 else 0.0
+    worst = float(delay[out][np.argmax(np.abs(delay[out] - (lo + hi) / 2))])
+    return {"kind": "horizon", "count": len(starts), "times": starts,
+            "text": f"the measured actuator delay left the horizon's band "
+                    f"{1e3 * lo:.0f}-{1e3 * hi:.0f} ms (predictor.horizon ± "
+                    f"predictor.horizon_band) for {step * int(out.sum()):.1f} s from "
+                    f"t = {starts[0]:.1f} s, up to {1e3 * worst:.1f} ms: the horizon was held "
+                    f"at the band's edge instead of making up the rig's delay; type "
+                    f"predictor.horizon nearer the measurement"}
 
 
 def _force_rate(result: RunResult) -> float | None:

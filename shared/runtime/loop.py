@@ -69,6 +69,12 @@ class Estimate:
     horizon_sub: float  # [s]
 
 
+def horizon_band(typed: float, band: float) -> tuple[float, float]:
+    """The local horizon's bounds [s]: the typed ``predictor.horizon`` ± ``predictor.
+    horizon_band``, not below 0 (where a measured actuator delay can take it)."""
+    return max(0.0, typed - band), typed + band
+
+
 class Estimation:
     """Observers (11.3, 10.3) and the predictor ``predictor.kind`` names
     (:mod:`rthm.runtime.predictors`; the thesis' polynomial, 9.6, by default) on the loop's
@@ -122,8 +128,8 @@ class Estimation:
         ignored."""
         if not math.isfinite(delay):
             return
-        lo = max(0.0, self.typed_horizon - self.horizon_band)
-        target = min(max(delay, lo), self.typed_horizon + self.horizon_band)
+        lo, hi = horizon_band(self.typed_horizon, self.horizon_band)
+        target = min(max(delay, lo), hi)
         step = self.horizon_rate * self.period
         self._horizon_exact += min(max(target - self._horizon_exact, -step), step)
         self.horizon = round(self._horizon_exact, 4)

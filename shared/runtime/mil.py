@@ -48,6 +48,7 @@ from rthm.runtime.loop import (
     NumericalSubstructure,
     ReferenceBuffer,
     Sensing,
+    horizon_band,
     on_model_time,
 )
 from rthm.runtime.result import RunResult
@@ -290,6 +291,7 @@ def run(
     result.kpis["actuator_delay"] = {
         "source": c.predictor.horizon_source, "delay": dm.delay, "raw": dm.raw,
         "correlation": dm.correlation, "windows": dm.valid, "rejected": dm.rejected,
+        "band": list(horizon_band(c.predictor.horizon, c.predictor.horizon_band)),
     }
     result.kpis["supervisor"] = {
         "state": supervisor.state, "reason": supervisor.reason, "safe_at": safe_at,
