@@ -141,7 +141,8 @@ class RigService(Service):
         est = meter.update(t)
         if t - self._delay_published >= self.ACTUATOR_PERIOD:
             self._delay_published = t
-            self.publish("actuator", t, delay=est.delay,
+            # the stream's range is [0, 0.2] s, the estimator's search: never outside it
+            self.publish("actuator", t, delay=min(max(est.delay, 0.0), 0.2),
                          raw=est.raw if 0.0 <= est.raw <= 0.2 else 0.0,
                          correlation=est.correlation if -1.0 <= est.correlation <= 1.0
                          else 0.0, windows=est.valid, rejected=est.rejected)

@@ -94,8 +94,8 @@ def locked_experiment(*, dead: float, every: int,
     fewer), each taken 4 ms (+ up to 3 ms of jitter) after its sample and held; the motor
     (dead time, 13 ms lag: scipy's lsim) read back once a hold, ``phase`` after the target was
     taken, by an estimator given ``lag``, for each (phase, lag) of ``runs``. Returns each
-    estimate's error against the closed form of the held line: the hold's mean age + the
-    dead time + the lag's phase delay at W."""
+    estimate's error against the motor's phase delay at W from the commands, by a sine fit
+    of the simulated motor."""
     T, tau, duration = 0.02, 0.013, 9.0
     rng = np.random.default_rng(2)
     tk = np.arange(0.0, duration, T)[::every]
@@ -105,9 +105,8 @@ def locked_experiment(*, dead: float, every: int,
     idx = np.searchsorted(taken, fine - dead, side="right") - 1
     held = np.where(idx >= 0, cmd[np.maximum(idx, 0)], 0.0)
     _, motor, _ = signal.lsim(([1.0], [tau, 1.0]), held, fine)
-    h = np.diff(taken)
-    want = float(np.sum(h * (taken[:-1] - tk[:-1] + h / 2)) / h.sum()) + dead + \
-        math.atan(W * tau) / W
+    late = fine > 3.0
+    want = ((-sine_phase(fine[late], np.asarray(motor)[late])) % (2 * math.pi)) / W
     errors = []
     for phase, lag in runs:
         est = ActuatorDelayEstimator(initial=0.0, lag=lag)
@@ -136,6 +135,66 @@ def test_read_backs_locked_to_the_hold_are_read_through_the_lag(dead: float,
     held = locked_experiment(dead=dead, every=every, runs=[(p, 0.013) for p in phases])
     assert max(abs(e) for e in held) < 0.0003, held
     assert max(abs(e) for e in plain) > 0.0008, plain  # what the hold model is for
+
+
+def line_experiment(*, dead: float = 0.019, tau: float = 0.013, lag: float | None = 0.013,
+                    drop: tuple[int, ...] = (), spread: float = 0.0, duration: float = 10.0,
+                    seed: int = 1) -> tuple[float, ActuatorDelayEstimator]:
+    """A 9600-baud line: every 40 ms a batch takes the newest target (20 ms loop, 4 ms
+    transport), but not the batches n with n % 5 in ``drop`` (irregular holds, the same in
+    every window); the motor (dead time, lag τ: scipy's lsim) read back 12 ms after each
+    acknowledgement, plus up to ``spread`` of the hold at random. Returns (the motor's phase
+    delay at W from the commands by a sine fit, the estimator)."""
+    rng = np.random.default_rng(seed)
+    tk = np.arange(0.0, duration, 0.02)
+    cmd = 0.3 * np.sin(W * tk)
+    taken, sent = [], []
+    for n, s in enumerate(np.arange(0.04, duration, 0.04)):
+        i = int(np.searchsorted(tk + 0.004, s, side="right")) - 1
+        if n % 5 not in drop and (not sent or i > sent[-1]):
+            taken.append(s + 0.002)
+            sent.append(i)
+    ta, idx = np.asarray(taken), np.asarray(sent)
+    fine = np.arange(0.0, duration, 2e-4)
+    k = np.searchsorted(ta, fine - dead, side="right") - 1
+    held = np.where(k >= 0, cmd[idx[np.maximum(k, 0)]], 0.0)
+    _, motor, _ = signal.lsim(([1.0], [tau, 1.0]), held, fine) if tau > 0 else (0, held, 0)
+    motor = np.asarray(motor)
+    est = ActuatorDelayEstimator(initial=0.046, lag=lag)
+    for a, i in zip(ta, idx, strict=True):
+        est.command(float(tk[i]), float(cmd[i]), float(a))
+        r = a + 0.012 + spread * 0.04 * rng.random()
+        if r < duration:
+            est.position(float(r), float(np.interp(r, fine, motor)))
+        est.update(float(a))
+    late = fine > 3.0
+    return ((-sine_phase(fine[late], motor[late])) % (2 * math.pi)) / W, est
+
+
+@pytest.mark.parametrize(("drop", "spread"), [((2,), 0.0), ((1, 3), 0.0), ((), 0.42)])
+def test_the_hold_model_follows_a_line_that_drops_batches_or_half_locks(
+        drop: tuple[int, ...], spread: float) -> None:
+    """Irregular holds (one or two batches in five not sent: 40, 80 and 120 ms holds) and
+    read-backs spread over part of the hold (mean resultant length ≈ 0.7): within 0.5 ms of
+    the sine-fit truth, on one model the whole run."""
+    truth, est = line_experiment(drop=drop, spread=spread)
+    assert est.state.valid >= 5 and est.locked
+    assert est.state.delay == pytest.approx(truth, abs=0.0005), (est.state, truth)
+
+
+def test_a_motor_too_fast_for_its_hold_gives_no_estimate_rather_than_a_wrong_one() -> None:
+    """τ = 2 ms against 40 ms holds read at one point: the step's place in the hold cannot be
+    told (a plain estimate is off by up to 20 ms): the typed horizon stays."""
+    _, est = line_experiment(tau=0.002, lag=0.002)
+    assert est.state.valid == 0 and est.state.delay == 0.046
+
+
+def test_a_delay_beyond_the_search_gives_no_estimate() -> None:
+    """A 150 ms dead time puts the motor's delay at 205 ms, beyond the 200 ms search (and the
+    actuator stream's range): no window is accepted, the published delay stays in range."""
+    truth, est = line_experiment(dead=0.150)
+    assert truth > 0.2
+    assert est.state.valid == 0 and 0.0 <= est.state.delay <= 0.2
 
 
 def test_read_backs_spread_over_the_hold_use_the_plain_model_and_no_lag() -> None:
@@ -270,9 +329,9 @@ def test_mil_measures_the_virtual_rigs_delay_and_the_horizon_follows_it(dead: fl
     # MIL reads the motor at the ticks only, always at one phase of each target's hold: the
     # hold model reads it through the motor's lag. The closed form is for a linear motor;
     # this loop's limit cycle at the physical mode drives the motor near and into its speed
-    # limit (5 rad/s), which the closed form leaves out: +0.7, +0.5 and -0.0 ms at 10, 19 and
-    # 30 ms, within the 2 ms the hardware estimate is held to (the plain model: +0.2, +1.5,
-    # -1.0 ms)
+    # limit (5 rad/s), which the closed form leaves out: +0.6, +0.5 and -0.05 ms at 10, 19
+    # and 30 ms, within the 2 ms the hardware estimate is held to (the plain model: +0.2,
+    # +1.5, -1.0 ms)
     assert got["delay"] == pytest.approx(want, abs=0.002), (got, want)
     horizon = result.signals["horizon"]
     assert horizon[-1] == pytest.approx(got["delay"], abs=1e-4)  # the local path uses it

@@ -19,16 +19,19 @@ point of the hold (a line that carries one ``LA`` + ``M`` + ``POS`` batch and no
 at 9600 baud, or a loop that reads the motor at its own ticks) see the motor at one point of
 its step response every time, which moves the plain estimate by up to ±H/2 for a hold H (up
 to 8 ms with 40 ms holds). Given the motor's identified lag τ (``lag``: ``rig.motor_lag``,
-from ``rthm identify motor-step``), such windows (``locked``: the read-backs' mean resultant
-length on the hold's circle) are read with the hold model instead: the targets the drive
-took, each held from the time ``a_k`` it took it, through the lag τ, d later, fitted to the
-read-backs by the same search over d; the published delay is then
-
-    D = d + Σ H_k·(a_k − t_k + H_k/2) / Σ H_k + atan(ωτ)/ω
-
-(the hold's mean age from the sample times t_k, with the zero-order hold's exact ωH/2 of
-phase, and the lag's phase delay at the window's frequency ω = rms(dθ/dt)/rms(θ)). A lag
-identified δτ off moves it by about δτ to 2δτ; with read-backs spread over the hold the plain
+from ``rthm identify motor-step``), such windows are read with the hold model instead (when
+the read-backs' mean resultant length on the hold's circle is above ``locked``, and until it
+falls below ``unlocked``; for holds of ``hold_min`` and longer; a window with τ < H/8 gives
+no estimate, as the lagged staircase is then flat between its steps and d cannot be told
+from the read-backs, where a plain estimate would be off by up to H/2): the
+targets the drive took, each held from the time ``a_k`` it took it, through the lag τ, d
+later, fitted to the read-backs by the same search over d. The published delay is the fitted
+motor's own phase delay from the targets' sample times t_k: the same search again, on the
+model's angle at times spread over the holds, as the plain model reads a motor read back at
+every phase (about d + the hold's mean age a_k − t_k + H/2 + τ; measured so, irregular holds
+and the lag's phase at the motion's frequency come out as they are). A lag identified off
+moves the estimate the other way and by more: at 40 ms holds with τ = 13 ms, a τ of 10 ms
+gave +4.9 ms and one of 16 ms −3.8 ms. With the read-backs spread over the hold the plain
 model needs no τ and is used. A window
 with too little motion (``min_motion``), a poor fit (``min_correlation``) or a gain off one
 (``max_gain_error``: a speed-limited or slack motor) gives no estimate;
@@ -63,14 +66,16 @@ class ActuatorDelayParams:
     # of its shift (the whole range again if the peak is at the band's edge): a fifth of the
     # work, which runs in the rig's loop (0: always the whole range)
     sample_period: float = 0.01  # read-back kept at most this often (bounds the work)
-    min_motion: float = 0.002  # RMS of the detrended command below which nothing is learnt
+    min_motion: float = 0.002  # RMS of the detrended read-back below which nothing is learnt
     min_correlation: float = 0.999  # a linear position servo fits to 0.99999; a speed-limited
     # or slack one (a limit cycle) does not, and its "delay" would pull the horizon along
     max_gain_error: float = 0.03  # a position servo's angle follows its target one to one:
     # a window whose best-fit gain is further from 1 (speed-limited, slack) is refused
     median: int = 5  # window estimates in the running median
-    locked: float = 0.8  # read-backs this locked to the hold (see _phase_locked) are read
-    # with the hold model, given the motor's lag
+    locked: float = 0.5  # read-backs this locked to the hold (see _phase_locked) are read
+    # with the hold model, given the motor's lag …
+    unlocked: float = 0.35  # … until they are spread below this (no flipping between models)
+    hold_min: float = 0.004  # a shorter hold moves a plain estimate by under 2 ms: plain
     max_rate: float = 0.01  # largest change of the published estimate per second [s/s]
 
     def __post_init__(self) -> None:
@@ -84,6 +89,10 @@ class ActuatorDelayParams:
             raise ValueError("actuator delay: band must be >= 0")
         if not (math.isfinite(self.max_gain_error) and self.max_gain_error > 0):
             raise ValueError("actuator delay: max_gain_error must be > 0")
+        if not 0 <= self.unlocked <= self.locked <= 1:
+            raise ValueError("actuator delay: need 0 <= unlocked <= locked <= 1")
+        if not (math.isfinite(self.hold_min) and self.hold_min >= 0):
+            raise ValueError("actuator delay: hold_min must be >= 0")
         if not 0 < self.min_correlation <= 1:
             raise ValueError("actuator delay: min_correlation must be in (0, 1]")
         if self.median < 1:
@@ -127,7 +136,8 @@ class ActuatorDelayEstimator:
         self._pos: deque[float] = deque()
         self._raw: deque[float] = deque(maxlen=p.median)
         self._next = -math.inf
-        self.locked = False  # the last window's read-backs were locked to the hold
+        self.lock = 0.0  # how locked the last window's read-backs were (see _phase_locked)
+        self.locked = False  # … above ``locked``, with hysteresis
         self._last_shift: tuple[bool, float] | None = None  # (hold model, shift) accepted
         self._last_t = math.nan
         self._started = False  # a measurement has replaced ``initial``
@@ -205,18 +215,57 @@ class ActuatorDelayEstimator:
         tp, xp = tp[keep], xp[keep]
         if tp.size < 20 or tp[-1] - tp[0] < p.window / 2:
             return math.nan, math.nan
-        self.locked = _phase_locked(ta, tp) > p.locked
-        held = self.lag is not None and self.locked
-        if not held:  # the plain model: the command D later
-            model, added = (lambda u: np.interp(u, tc, xc)), 0.0
-        else:  # the hold model: the lagged staircase, d after the drive took each target
-            assert self.lag is not None
-            model, added = _held(ta, xc, self.lag), _hold_delay(tc, ta, xc, self.lag)
-            if not math.isfinite(added):
-                return math.nan, math.nan
+        self.lock = _phase_locked(ta, tp)
+        self.locked = self.lock > (p.unlocked if self.locked else p.locked)  # hysteresis
+        holds = np.diff(ta)
+        hold = float(np.median(holds)) if holds.size else 0.0
+        # the hold model where it is needed and can be told from the read-backs: a hold long
+        # enough to move a plain estimate (by up to H/2), a lag long enough to show within it
+        long_hold = self.lag is not None and self.locked and hold >= p.hold_min
+        if long_hold and self.lag is not None and self.lag < hold / 8:
+            # a motor this fast is a staircase read at one point of each step: where in the
+            # hold its step came cannot be told (a plain estimate is off by up to H/2)
+            return math.nan, math.nan
+        held = long_hold
         y = _detrend(tp, xp)
         if float(np.sqrt(np.mean(y * y))) < p.min_motion:
             return math.nan, math.nan
+        plain = lambda u: np.interp(u, tc, xc)  # noqa: E731  the command D later
+        centre = self._last_shift[1] if self._last_shift is not None \
+            and self._last_shift[0] == held else None
+        lag = self.lag if held and self.lag is not None else 0.0
+        # held: the lagged staircase of the targets, d after the drive took each
+        model = _held(ta, xc, lag) if held else plain
+        shift, best = self._search(model, tp, y, centre)
+        if math.isnan(shift):
+            return math.nan, best
+        x = _detrend(tp, model(tp - shift))
+        gain = float(x @ y) / float(x @ x) if float(x @ x) > 0 else math.nan
+        if not abs(gain - 1.0) <= p.max_gain_error:
+            return math.nan, best  # it follows, but not one to one: saturated or slack
+        self._last_shift = (held, shift)
+        if not held:
+            return shift, best
+        # the fitted motor's own phase delay from the targets' sample times: the same search,
+        # on the model's angle at times spread over the holds (as a plain estimate of a motor
+        # read back at every phase would be), near d + the hold's mean age + H/2 + τ
+        grid = np.arange(tp[0], tp[-1], max(hold / 5.3, 0.001))
+        ym = _detrend(grid, model(grid - shift))
+        guess = shift + float(np.mean(ta - tc)) + hold / 2 + lag
+        delay, _ = self._search(plain, grid, ym, guess, span=hold + p.band, threshold=0.9)
+        if not 0.0 <= delay <= p.max_delay:
+            return math.nan, best  # beyond the search (NaN: its peak at the edge)
+        return delay, best
+
+    def _search(self, model: Callable[[np.ndarray], np.ndarray], tp: np.ndarray,
+                y: np.ndarray, centre: float | None, span: float | None = None,
+                threshold: float | None = None) -> tuple[float, float]:
+        """(shift, correlation) of the best alignment of ``model(t − shift)`` with the
+        detrended ``y`` at ``tp``: a coarse grid over the whole range, or ``span`` (default
+        ``band``) either side of ``centre`` with the whole range again if the peak is at its
+        edge, then a fine grid and a parabola through the peak. NaN: the peak at the edge of
+        the range, or a correlation below ``threshold`` (default ``min_correlation``)."""
+        p = self.params
         yy = math.sqrt(float(y @ y))
 
         def correlation(shifts: np.ndarray) -> np.ndarray:
@@ -228,8 +277,9 @@ class ActuatorDelayEstimator:
 
         full = np.arange(0.0, p.max_delay + 0.5 * p.coarse, p.coarse)
         coarse = full
-        if self._last_shift is not None and self._last_shift[0] == held and p.band > 0:
-            near = np.abs(full - self._last_shift[1]) <= p.band
+        width = p.band if span is None else span
+        if centre is not None and width > 0:
+            near = np.abs(full - centre) <= width
             if np.count_nonzero(near) >= 3:
                 coarse = full[near]
         c = correlation(coarse)
@@ -245,19 +295,14 @@ class ActuatorDelayEstimator:
         corr = correlation(fine)
         i = int(np.argmax(corr))
         best = float(corr[i])
-        if best < p.min_correlation:
+        if best < (p.min_correlation if threshold is None else threshold):
             return math.nan, best  # a poor fit: the motor does not follow its command
-        x = _detrend(tp, model(tp - fine[i]))
-        gain = float(x @ y) / float(x @ x) if float(x @ x) > 0 else math.nan
-        if not abs(gain - 1.0) <= p.max_gain_error:
-            return math.nan, best  # it follows, but not one to one: saturated or slack
         shift = float(fine[i])
         if 0 < i < fine.size - 1:  # the parabola through the peak and its neighbours
             c0, c1, c2 = corr[i - 1], corr[i], corr[i + 1]
             denom = c0 - 2 * c1 + c2
             shift += (0.5 * (c0 - c2) / denom if denom < 0 else 0.0) * p.resolution
-        self._last_shift = (held, shift)
-        return shift + added, best
+        return shift, best
 
 
 def warm_up(lag: float | None) -> None:
@@ -308,23 +353,6 @@ def _held(ta: np.ndarray, xc: np.ndarray, lag: float) -> Callable[[np.ndarray], 
         return np.asarray(xc[k] + (at[k] - xc[k]) * np.exp(-s / lag))
 
     return angle
-
-
-def _hold_delay(tc: np.ndarray, ta: np.ndarray, xc: np.ndarray, lag: float) -> float:
-    """The phase delay, relative to the targets' sample times ``tc``, of their staircase taken
-    at ``ta`` and lagged by τ: the hold's mean age Σ H_k·(a_k − t_k + H_k/2) / Σ H_k (the
-    zero-order hold's ωH/2 of phase, exact at every frequency) plus atan(ωτ)/ω at the motion's
-    frequency ω = rms(dθ/dt) / rms(θ), both over the window. NaN: no hold to measure."""
-    hold = np.diff(ta)
-    if hold.size == 0 or not float(hold.sum()) > 0:
-        return math.nan
-    age = float(np.sum(hold * (ta[:-1] - tc[:-1] + hold / 2)) / hold.sum())
-    if lag <= 0:
-        return age
-    x = _detrend(tc, xc)
-    rate = np.diff(x) / np.maximum(np.diff(tc), 1e-9)
-    w = math.sqrt(float(np.mean(rate * rate)) / max(float(np.mean(x * x)), 1e-300))
-    return age + (math.atan(w * lag) / w if w > 0 else lag)
 
 
 def _detrend(t: np.ndarray, x: np.ndarray) -> np.ndarray:
