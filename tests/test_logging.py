@@ -362,3 +362,35 @@ def test_cli_recover_and_export(tmp_path: Path, capsys: pytest.CaptureFixture[st
     args = parser.parse_args(["export", str(not_mcap), "--to", "parquet"])
     with pytest.raises(ConfigError, match="not an MCAP file"):
         args.func(args)
+
+
+def test_exports_carry_test_time_where_an_operator_started_the_test(tmp_path: Path) -> None:
+    """A console's start at rig time 7.3 s (after a foreign start and a refused command): the
+    tables get t_test = t − 7.3, the .mat file test_start; a log with no orchestrator's start
+    gets no t_test."""
+    control = STATE.replace("/state", "/control")
+    msgs = [
+        *sample_log(),
+        (control, pack(seq=0, t=1.0, command="start", source="intruder@x", run="r"), T0_NS + 1),
+        (control, pack(seq=1, t=7.3, command="start", source="orchestrator@lab", run="r"),
+         T0_NS + 2),
+        (control, pack(seq=2, t=9.0, command="start", source="orchestrator@lab", run="r"),
+         T0_NS + 3)]
+    writer = write(tmp_path / "op", msgs)
+    out = tmp_path / "out"
+    state_t = np.array([msgpack.unpackb(p)["t"] for k, p, _ in msgs if k == STATE])
+    [mat_path] = export(writer.files, "mat", out)
+    mat = sio.loadmat(mat_path)
+    assert float(mat["test_start"].ravel()[0]) == 7.3
+    np.testing.assert_allclose(mat["state"]["t_test"][0, 0].ravel(), state_t - 7.3)
+    export(writer.files, "csv", out)
+    table = np.genfromtxt(out / "op_csv" / "state.csv", delimiter=",", names=True)
+    np.testing.assert_allclose(table["t_test"], state_t - 7.3)
+    export(writer.files, "parquet", out)
+    tab = pq.read_table(out / "op_parquet" / "force_ref.parquet")
+    assert tab.schema.metadata[b"rthm.test_start"] == b"7.3"
+    assert tab.column("t_test").to_numpy()[0] == pytest.approx(-7.3)
+    plain = write(tmp_path / "auto", sample_log())
+    export(plain.files, "csv", out)
+    with open(out / "auto_csv" / "state.csv", newline="") as f:
+        assert "t_test" not in next(csv.reader(f))

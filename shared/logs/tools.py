@@ -23,8 +23,13 @@ appearance (``v``, ``seq``, ``t``, …; a field missing from a message is NaN). 
 names are made valid MATLAB identifiers: ``rthm/lab1/state`` → ``state``,
 ``rthm/lab1/health/sensing`` → ``health_sensing``, ``rthm/_log/gaps`` → ``log_gaps``; if two rigs
 share a stream name the rig is kept (``lab1_state``). A payload field named like one of the three
-time columns is renamed ``payload_<name>``. In ``mcap-json``, messages that are not a msgpack map
-are left out and non-finite floats become ``null``.
+time columns is renamed ``payload_<name>``. Where the log holds the test's start (the first
+``start`` an orchestrating launcher put on ``control``: :func:`test_start`), every table with a
+payload ``t`` gets a last column ``t_test`` = ``t`` − that start [s], the time of the report and
+of ``timeseries.*`` (they differ when an operator started the test at the console), and the
+start itself is ``test_start`` in ``mat`` and ``rthm.test_start`` in Parquet's metadata. In
+``mcap-json``, messages that are not a msgpack map are left out and non-finite floats become
+``null``.
 """
 
 from __future__ import annotations
@@ -500,20 +505,45 @@ def stream_names(keys: Iterable[str]) -> dict[str, str]:
     return names
 
 
-def table(stream: StreamData) -> dict[str, np.ndarray | list[Any]]:
-    """Columns of a stream for export: the three time columns, then the payload fields."""
+def test_start(streams: dict[str, StreamData]) -> float | None:
+    """The rig time [s] of the test's start in the log: the first ``start`` that an
+    orchestrating launcher (source ``orchestrator@…``) put on a ``control`` key; None if the
+    log holds none. An operator at the console starts the test when ready, so test time 0 is
+    there, not at the rig clock's 0 (the report's and ``timeseries.*``'s time)."""
+    starts = []
+    for key, stream in streams.items():
+        if key.count("/") != 2 or not key.startswith("rthm/") or not key.endswith("/control"):
+            continue
+        t, command, source = (stream.fields.get(n) for n in ("t", "command", "source"))
+        if not isinstance(t, np.ndarray) or not isinstance(command, list) \
+                or not isinstance(source, list):
+            continue
+        starts += [float(ti) for ti, c, src in zip(t, command, source, strict=True)
+                   if c == "start" and isinstance(src, str) and src.startswith("orchestrator@")
+                   and math.isfinite(float(ti))]
+    return min(starts) if starts else None
+
+
+def table(stream: StreamData, t0: float | None = None) -> dict[str, np.ndarray | list[Any]]:
+    """Columns of a stream for export: the three time columns, then the payload fields; with
+    the test's start ``t0`` [s rig time], a last column ``t_test`` = payload ``t`` − t0."""
     cols: dict[str, np.ndarray | list[Any]] = {
         "log_time": stream.log_time, "publish_time": stream.publish_time,
         "sequence": stream.sequence}
-    for name, values in stream.fields.items():
-        col = matlab_name(name)
-        if col in TIME_COLUMNS:
-            col = f"payload_{col}"
+
+    def put(col: str, values: np.ndarray | list[Any]) -> None:
         unique, n = col, 2
         while unique in cols:
             unique = f"{col}_{n}"
             n += 1
         cols[unique] = values
+
+    for name, values in stream.fields.items():
+        col = matlab_name(name)
+        put(f"payload_{col}" if col in TIME_COLUMNS else col, values)
+    t = stream.fields.get("t")
+    if t0 is not None and isinstance(t, np.ndarray) and t.dtype.kind == "f":
+        put("t_test", t - t0)
     return cols
 
 
@@ -551,10 +581,13 @@ def _export_mat(streams: dict[str, StreamData], path: Path) -> list[Path]:
     from scipy import io as sio
 
     names = stream_names(streams)
+    t0 = test_start(streams)
     mat: dict[str, Any] = {}
+    if t0 is not None:
+        mat["test_start"] = t0
     for key, stream in streams.items():
         struct_: dict[str, Any] = {"key": key}
-        for col, values in table(stream).items():
+        for col, values in table(stream, t0).items():
             if isinstance(values, list):
                 cell = np.empty(len(values), dtype=object)
                 cell[:] = [_text(v) for v in values]
@@ -572,15 +605,19 @@ def _export_parquet(streams: dict[str, StreamData], folder: Path) -> list[Path]:
 
     folder.mkdir(parents=True, exist_ok=True)
     written = []
+    t0 = test_start(streams)
     for key, name in stream_names(streams).items():
         arrays = {}
-        for col, values in table(streams[key]).items():
+        for col, values in table(streams[key], t0).items():
             try:
                 arrays[col] = pa.array(values)
             except (pa.ArrowInvalid, pa.ArrowTypeError):
                 arrays[col] = pa.array([None if v is None else _text(v) for v in values],
                                        type=pa.string())
-        tab = pa.table(arrays).replace_schema_metadata({"rthm.key": key, "rthm.stream": name})
+        meta = {"rthm.key": key, "rthm.stream": name}
+        if t0 is not None:
+            meta["rthm.test_start"] = repr(t0)
+        tab = pa.table(arrays).replace_schema_metadata(meta)
         path = folder / f"{name}.parquet"
         pq.write_table(tab, path)
         written.append(path)
@@ -600,8 +637,9 @@ def _csv_cell(value: Any) -> str:
 def _export_csv(streams: dict[str, StreamData], folder: Path) -> list[Path]:
     folder.mkdir(parents=True, exist_ok=True)
     written = []
+    t0 = test_start(streams)
     for key, name in stream_names(streams).items():
-        cols = table(streams[key])
+        cols = table(streams[key], t0)
         path = folder / f"{name}.csv"
         with open(path, "w", newline="") as f:
             out = csv.writer(f, lineterminator="\n")
