@@ -25,13 +25,19 @@ from __future__ import annotations
 
 import logging
 import math
+import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 from rthm.blocks.actuator_delay import ActuatorDelayEstimator, warm_up
 from rthm.cases import initial_tension
 from rthm.config import ConfigError
 from rthm.rig.hardware import VIRTUAL, BackendError, RigBackend, hardware_from_dict, open_backend
 from rthm.transport.bus import Deadlines, Service, main_for
+
+# the interpreter's switch interval in the rig's process [s]: a thread that wants the lock (the
+# loop, woken at its deadline) gets it within this of asking (Python's default is 5 ms)
+SWITCH_INTERVAL = 0.0005
 
 log = logging.getLogger("rthm.rig")
 
@@ -62,9 +68,14 @@ class RigService(Service):
         self.publisher("actuator")
         # with the motor's identified lag: read-backs locked to the hold (9600 baud) are read
         # through it (rthm.blocks.actuator_delay)
+        # its window's search (about 0.4-1 ms every 0.5 s) runs in a worker thread, off the
+        # loop's deadline; the interpreter hands the loop the lock within 0.5 ms of asking
+        self._delay_worker = ThreadPoolExecutor(1, thread_name_prefix="rthm-actuator-delay")
+        sys.setswitchinterval(min(sys.getswitchinterval(), SWITCH_INTERVAL))
         self.delay_meter = ActuatorDelayEstimator(initial=min(c.predictor.horizon, 0.2),
-                                                  lag=c.rig.motor_lag)
-        warm_up(c.rig.motor_lag)  # not in the loop's first window
+                                                  lag=c.rig.motor_lag,
+                                                  runner=self._delay_worker)
+        warm_up(c.rig.motor_lag)  # numpy's first calls, not in the first window
         self._delay_published = -math.inf
         self._position_t = -math.inf
         self._fed = -math.inf  # acknowledgement time of the last target fed to the meter
@@ -261,6 +272,9 @@ class RigService(Service):
         backend = getattr(self, "backend", None)
         if backend is not None:
             backend.close()
+        worker = getattr(self, "_delay_worker", None)
+        if worker is not None:
+            worker.shutdown(wait=False, cancel_futures=True)
 
     def status(self) -> dict[str, object]:
         backend = getattr(self, "backend", None)

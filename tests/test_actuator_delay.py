@@ -19,6 +19,8 @@ import os
 import subprocess
 import sys
 import time
+from collections.abc import Callable
+from concurrent.futures import Future
 from pathlib import Path
 
 import numpy as np
@@ -296,6 +298,63 @@ def test_the_search_near_the_last_shift_finds_what_the_whole_range_finds() -> No
     seen = [(a, b) for a, b in raws if not (math.isnan(a) and math.isnan(b))]
     assert seen == [(a, b) for a, b in seen if a == b]  # the same, window by window
     assert narrow.state.delay == pytest.approx(0.080, abs=2e-4)
+
+
+class _Deferred:
+    """An executor whose jobs run when the test says (a worker thread's result, late)."""
+
+    def __init__(self) -> None:
+        self.jobs: list[tuple[Future[object], Callable[..., object], tuple[object, ...]]] = []
+
+    def submit(self, fn: Callable[..., object], *args: object) -> Future[object]:
+        future: Future[object] = Future()
+        self.jobs.append((future, fn, args))
+        return future
+
+    def run(self) -> None:
+        for future, fn, args in self.jobs:
+            try:
+                future.set_result(fn(*args))
+            except Exception as exc:
+                future.set_exception(exc)
+        self.jobs.clear()
+
+
+def test_a_search_run_off_the_loop_gives_what_the_inline_one_gives() -> None:
+    """The rig service runs each window's search in a worker thread and takes its outcome at a
+    later update: the same windows and estimate as inline; a reset() while one is out throws
+    it away; a search that raises counts as rejected and never reaches the caller."""
+    T = 0.02
+    deferred = _Deferred()
+    inline = ActuatorDelayEstimator(initial=0.046, lag=0.013)
+    off = ActuatorDelayEstimator(initial=0.046, lag=0.013, runner=deferred)  # type: ignore[arg-type]
+    for k in range(round(12.0 / T)):
+        t = k * T
+        for est in (inline, off):
+            est.command(t, 0.3 * math.sin(W * t), t + 0.004)
+            est.position(t, 0.3 * math.sin(W * (t - 0.046)))
+        inline.update(t)
+        off.update(t)
+        deferred.run()  # done before the next sample: taken by its update
+    assert off.state.valid == inline.state.valid and off.state.rejected == inline.state.rejected
+    assert off.state.delay == pytest.approx(inline.state.delay, abs=2e-4)
+    last_raw, rejected = off.state.raw, off.state.rejected
+    assert math.isfinite(last_raw)
+    off._next = -math.inf
+    off.update(12.0)  # a search goes out, and raises
+    assert len(deferred.jobs) == 1
+    deferred.jobs = [(f, lambda *_: 1 / 0, a) for f, _, a in deferred.jobs]
+    deferred.run()
+    off.update(12.02)
+    assert off.state.rejected == rejected + 1 and off.state.raw == last_raw
+    before = off.state.valid + off.state.rejected
+    off._next = -math.inf
+    off.update(12.04)  # a search goes out …
+    assert len(deferred.jobs) == 1
+    off.reset()  # … the drive is disabled before it comes back
+    deferred.run()
+    off.update(12.06)
+    assert off.state.valid + off.state.rejected == before  # not counted
 
 
 @pytest.mark.parametrize("bad", [{"window": 0.0}, {"max_delay": 3.0}, {"min_correlation": 0.0},

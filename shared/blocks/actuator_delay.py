@@ -48,6 +48,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Callable
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -110,6 +111,32 @@ class DelayEstimate:
     rejected: int  # windows with too little motion or a poor fit
 
 
+@dataclass(frozen=True)
+class _Snapshot:
+    """A window's data and the state its search starts from (see ``_snapshot``)."""
+
+    tc: np.ndarray  # targets' sample times
+    xc: np.ndarray  # targets
+    ta: np.ndarray  # when the drive took them
+    tp: np.ndarray  # read-back times
+    xp: np.ndarray  # read-backs
+    locked: bool
+    last_shift: tuple[bool, float] | None
+    generation: int
+
+
+@dataclass(frozen=True)
+class _Outcome:
+    """What a window's search found (see ``_take``)."""
+
+    raw: float
+    correlation: float
+    lock: float
+    locked: bool
+    shift: tuple[bool, float] | None
+    generation: int
+
+
 @dataclass
 class ActuatorDelayEstimator:
     """Online equivalent-delay estimate of the motor (see the module).
@@ -120,7 +147,10 @@ class ActuatorDelayEstimator:
     initial: float
     params: ActuatorDelayParams = field(default_factory=ActuatorDelayParams)
     lag: float | None = None  # the motor's identified first-order lag τ [s]: the hold model
-
+    # where the window's search runs: None, in update() itself (MIL: deterministic); an
+    # executor (the rig service's one worker thread), off the caller's loop, its result taken
+    # by a later update()
+    runner: Executor | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.initial) and 0 <= self.initial <= self.params.max_delay):
@@ -139,6 +169,8 @@ class ActuatorDelayEstimator:
         self.lock = 0.0  # how locked the last window's read-backs were (see _phase_locked)
         self.locked = False  # … above ``locked``, with hysteresis
         self._last_shift: tuple[bool, float] | None = None  # (hold model, shift) accepted
+        self._generation = 0  # reset() counts up: a search of older data is not taken
+        self._pending: Future[_Outcome] | None = None
         self._last_t = math.nan
         self._started = False  # a measurement has replaced ``initial``
         self._median_of, self._median = -1, math.nan
@@ -168,6 +200,7 @@ class ActuatorDelayEstimator:
         for q in (self._cmd_t, self._cmd, self._cmd_a, self._pos_t, self._pos):
             q.clear()
         self._last_shift = None
+        self._generation += 1
 
     def update(self, now: float) -> DelayEstimate:
         """The estimate at ``now``: a new window estimate every ``every`` seconds."""
@@ -181,15 +214,19 @@ class ActuatorDelayEstimator:
             self._pos_t.popleft()
             self._pos.popleft()
         s = self.state
-        if now >= self._next:
-            self._next = now + p.every
-            raw, corr = self._window()
-            if math.isnan(raw):
+        if self._pending is not None and self._pending.done():
+            future, self._pending = self._pending, None
+            try:
+                self._take(future.result())
+            except Exception:  # a search that failed teaches nothing
                 s.rejected += 1
+        if now >= self._next and self._pending is None:
+            self._next = now + p.every
+            snapshot = self._snapshot()
+            if self.runner is None:
+                self._take(self._search_window(snapshot))
             else:
-                s.valid += 1
-                self._raw.append(raw)
-            s.raw, s.correlation = raw, corr
+                self._pending = self.runner.submit(self._search_window, snapshot)
         if self._raw and math.isfinite(self._last_t):
             if self._median_of != s.valid:  # the median changes only with a new window
                 self._median_of, self._median = s.valid, float(np.median(np.asarray(self._raw)))
@@ -203,59 +240,89 @@ class ActuatorDelayEstimator:
         self._last_t = now
         return s
 
-    def _window(self) -> tuple[float, float]:
-        """(delay, correlation) of the current window, or (NaN, corr) if it tells nothing."""
+    def _snapshot(self) -> _Snapshot:
+        """What a window's search needs, copied: it may run in another thread."""
+        return _Snapshot(np.asarray(self._cmd_t), np.asarray(self._cmd),
+                         np.asarray(self._cmd_a), np.asarray(self._pos_t),
+                         np.asarray(self._pos), self.locked, self._last_shift,
+                         self._generation)
+
+    def _take(self, out: _Outcome) -> None:
+        """A window's outcome into the state (not one of data a reset() forgot)."""
+        if out.generation != self._generation:
+            return
+        s = self.state
+        self.lock, self.locked = out.lock, out.locked
+        if out.shift is not None:
+            self._last_shift = out.shift
+        if math.isnan(out.raw):
+            s.rejected += 1
+        else:
+            s.valid += 1
+            self._raw.append(out.raw)
+        s.raw, s.correlation = out.raw, out.correlation
+
+    def _search_window(self, w: _Snapshot) -> _Outcome:
+        """The window's (delay, correlation), or NaN if it tells nothing; reads only ``w``,
+        ``params`` and ``lag``."""
+        raw, corr, lock, locked, shift = self._window(w)
+        return _Outcome(raw, corr, lock, locked, shift, w.generation)
+
+    def _window(self, w: _Snapshot) -> tuple[float, float, float, bool,
+                                              tuple[bool, float] | None]:
+        """(delay, correlation, lock, locked, accepted shift) of a window; the delay NaN if
+        it tells nothing, the shift None if none was accepted."""
         p = self.params
-        if len(self._pos_t) < 20 or len(self._cmd_t) < 20:
-            return math.nan, math.nan
-        tc, xc, ta = np.asarray(self._cmd_t), np.asarray(self._cmd), np.asarray(self._cmd_a)
-        tp, xp = np.asarray(self._pos_t), np.asarray(self._pos)
+        lock, locked = 0.0, w.locked
+        if w.tp.size < 20 or w.tc.size < 20:
+            return math.nan, math.nan, lock, locked, None
+        tc, xc, ta, tp, xp = w.tc, w.xc, w.ta, w.tp, w.xp
         # read-back samples whose commands cover every shift searched
         keep = (tp - p.max_delay >= ta[0]) & (tp <= ta[-1])
         tp, xp = tp[keep], xp[keep]
         if tp.size < 20 or tp[-1] - tp[0] < p.window / 2:
-            return math.nan, math.nan
-        self.lock = _phase_locked(ta, tp)
-        self.locked = self.lock > (p.unlocked if self.locked else p.locked)  # hysteresis
+            return math.nan, math.nan, lock, locked, None
+        lock = _phase_locked(ta, tp)
+        locked = lock > (p.unlocked if locked else p.locked)  # hysteresis
         holds = np.diff(ta)
         hold = float(np.median(holds)) if holds.size else 0.0
         # the hold model where it is needed and can be told from the read-backs: a hold long
         # enough to move a plain estimate (by up to H/2), a lag long enough to show within it
-        long_hold = self.lag is not None and self.locked and hold >= p.hold_min
+        long_hold = self.lag is not None and locked and hold >= p.hold_min
         if long_hold and self.lag is not None and self.lag < hold / 8:
             # a motor this fast is a staircase read at one point of each step: where in the
             # hold its step came cannot be told (a plain estimate is off by up to H/2)
-            return math.nan, math.nan
+            return math.nan, math.nan, lock, locked, None
         held = long_hold
         y = _detrend(tp, xp)
         if float(np.sqrt(np.mean(y * y))) < p.min_motion:
-            return math.nan, math.nan
+            return math.nan, math.nan, lock, locked, None
         plain = lambda u: np.interp(u, tc, xc)  # noqa: E731  the command D later
-        centre = self._last_shift[1] if self._last_shift is not None \
-            and self._last_shift[0] == held else None
+        centre = w.last_shift[1] if w.last_shift is not None \
+            and w.last_shift[0] == held else None
         lag = self.lag if held and self.lag is not None else 0.0
         # held: the lagged staircase of the targets, d after the drive took each
         model = _held(ta, xc, lag) if held else plain
         shift, best = self._search(model, tp, y, centre)
         if math.isnan(shift):
-            return math.nan, best
+            return math.nan, best, lock, locked, None
         x = _detrend(tp, model(tp - shift))
         gain = float(x @ y) / float(x @ x) if float(x @ x) > 0 else math.nan
         if not abs(gain - 1.0) <= p.max_gain_error:
-            return math.nan, best  # it follows, but not one to one: saturated or slack
-        self._last_shift = (held, shift)
+            return math.nan, best, lock, locked, None  # follows, not one to one: saturated
+        accepted = (held, shift)
         if not held:
-            return shift, best
+            return shift, best, lock, locked, accepted
         # the fitted motor's own phase delay from the targets' sample times: the same search,
         # on the model's angle at times spread over the holds (as a plain estimate of a motor
         # read back at every phase would be), near d + the hold's mean age + H/2 + τ
-        grid = np.arange(tp[0], tp[-1], max(hold / 5.3, 0.001))
+        grid = np.arange(tp[0], tp[-1], max(hold / 2.7, 0.002))
         ym = _detrend(grid, model(grid - shift))
         guess = shift + float(np.mean(ta - tc)) + hold / 2 + lag
-        delay, _ = self._search(plain, grid, ym, guess, span=hold + p.band, threshold=0.9)
+        delay, _ = self._search(plain, grid, ym, guess, span=p.band / 2, threshold=0.9)
         if not 0.0 <= delay <= p.max_delay:
-            return math.nan, best  # beyond the search (NaN: its peak at the edge)
-        return delay, best
+            return math.nan, best, lock, locked, None  # beyond the search (NaN: the edge)
+        return delay, best, lock, locked, accepted
 
     def _search(self, model: Callable[[np.ndarray], np.ndarray], tp: np.ndarray,
                 y: np.ndarray, centre: float | None, span: float | None = None,
@@ -357,9 +424,9 @@ def _held(ta: np.ndarray, xc: np.ndarray, lag: float) -> Callable[[np.ndarray], 
 
 def _detrend(t: np.ndarray, x: np.ndarray) -> np.ndarray:
     """``x`` minus its least-squares line in ``t``."""
-    A = np.column_stack([np.ones_like(t), t - t.mean()])
-    coef, *_ = np.linalg.lstsq(A, x, rcond=None)
-    return x - A @ coef
+    tc = t - t.mean()
+    tt = float(tc @ tc)
+    return np.asarray(x - x.mean() - (float(x @ tc) / tt if tt > 0 else 0.0) * tc)
 
 
 def _detrend_rows(t: np.ndarray, X: np.ndarray) -> np.ndarray:
