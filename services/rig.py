@@ -66,10 +66,10 @@ class RigService(Service):
         else:
             self.publisher("drive")
         self.publisher("actuator")
-        # with the motor's identified lag: read-backs locked to the hold (9600 baud) are read
-        # through it (rthm.blocks.actuator_delay)
-        # its window's search (about 0.4-1 ms every 0.5 s) runs in a worker thread, off the
-        # loop's deadline; the interpreter hands the loop the lock within 0.5 ms of asking
+        # with the motor's identified lag, read-backs locked to the hold (9600 baud) are read
+        # through it (rthm.blocks.actuator_delay); its window's search (0.4-1 ms every 0.5 s)
+        # runs in a worker thread, off the loop's deadline, and the interpreter hands the loop
+        # the lock within SWITCH_INTERVAL of its asking
         self._delay_worker = ThreadPoolExecutor(1, thread_name_prefix="rthm-actuator-delay")
         sys.setswitchinterval(min(sys.getswitchinterval(), SWITCH_INTERVAL))
         self.delay_meter = ActuatorDelayEstimator(initial=min(c.predictor.horizon, 0.2),

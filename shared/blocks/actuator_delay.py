@@ -65,7 +65,7 @@ class ActuatorDelayParams:
     coarse: float = 0.002  # coarse grid the fine search starts from
     band: float = 0.02  # after an accepted window, the coarse search spans this either side
     # of its shift (the whole range again if the peak is at the band's edge): a fifth of the
-    # work, which runs in the rig's loop (0: always the whole range)
+    # coarse grid (0: always the whole range)
     sample_period: float = 0.01  # read-back kept at most this often (bounds the work)
     min_motion: float = 0.002  # RMS of the detrended read-back below which nothing is learnt
     min_correlation: float = 0.999  # a linear position servo fits to 0.99999; a speed-limited
