@@ -32,7 +32,8 @@ class LoggerService(Service):
         self.writer = LogWriter(
             out / "log" / "run",
             metadata=run_metadata(config_toml=to_toml(self.config.to_dict()),
-                                  extra={"rig": self.settings.rig, "service": "logger"}),
+                                  extra={"rig": self.settings.rig, "service": "logger",
+                                         "run": self.settings.run}),
         )
         writer = self.writer
 

@@ -71,7 +71,8 @@ class RigService(Service):
         # runs in a worker thread, off the loop's deadline, and the interpreter hands the loop
         # the lock within SWITCH_INTERVAL of its asking
         self._delay_worker = ThreadPoolExecutor(1, thread_name_prefix="rthm-actuator-delay")
-        sys.setswitchinterval(min(sys.getswitchinterval(), SWITCH_INTERVAL))
+        self._switch_interval = sys.getswitchinterval()  # process-wide: put back at close()
+        sys.setswitchinterval(min(self._switch_interval, SWITCH_INTERVAL))
         self.delay_meter = ActuatorDelayEstimator(initial=min(c.predictor.horizon, 0.2),
                                                   lag=c.rig.motor_lag,
                                                   runner=self._delay_worker)
@@ -274,7 +275,10 @@ class RigService(Service):
             backend.close()
         worker = getattr(self, "_delay_worker", None)
         if worker is not None:
+            self.delay_meter.runner = None  # a loop still running (a group's late member)
+            self.delay_meter.stopped = True  # … estimates no more
             worker.shutdown(wait=False, cancel_futures=True)
+            sys.setswitchinterval(self._switch_interval)
 
     def status(self) -> dict[str, object]:
         backend = getattr(self, "backend", None)

@@ -20,7 +20,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable
-from concurrent.futures import Future
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -355,6 +355,11 @@ def test_a_search_run_off_the_loop_gives_what_the_inline_one_gives() -> None:
     deferred.run()
     off.update(12.06)
     assert off.state.valid + off.state.rejected == before  # not counted
+    pool = ThreadPoolExecutor(1)
+    pool.shutdown()
+    off.runner, off._next = pool, -math.inf  # the rig service closed while its loop runs on
+    off.update(12.08)  # no RuntimeError from the shut pool: it estimates no more
+    assert off.stopped and off.state.valid + off.state.rejected == before
 
 
 @pytest.mark.parametrize("bad", [{"window": 0.0}, {"max_delay": 3.0}, {"min_correlation": 0.0},

@@ -74,6 +74,10 @@ def test_a_measured_delay_beyond_the_horizon_band_is_named_with_its_time() -> No
     assert not [a for a in run("predictor.horizon_source=measured") if a["kind"] == "horizon"]
     assert not [a for a in run("predictor.horizon_source=typed", "predictor.horizon_band=0.01")
                 if a["kind"] == "horizon"]
+    # a typed horizon beyond the 0.2 s search: the estimator starts at 0.2 s, below the band,
+    # and measures nothing here (a 57 ms rig): nothing measured left the band
+    assert not [a for a in run("predictor.horizon_source=measured", "predictor.horizon=0.25")
+                if a["kind"] == "horizon"]
 
 
 def test_the_substructure_holds_at_rest_before_the_start_and_counts_time_from_it() -> None:

@@ -365,26 +365,41 @@ def test_cli_recover_and_export(tmp_path: Path, capsys: pytest.CaptureFixture[st
 
 
 def test_exports_carry_test_time_where_an_operator_started_the_test(tmp_path: Path) -> None:
-    """A console's start at rig time 7.3 s (after a foreign start and a refused command): the
-    tables get t_test = t − 7.3, the .mat file test_start; a log with no orchestrator's start
+    """A console's start at rig time 7.3 s, after a foreign client's start and one of another
+    run (the run the logger wrote into the metadata decides): the tables get t_test = t − 7.3,
+    the .mat file test_start, per rig when the log has two; a log with no orchestrator's start
     gets no t_test."""
     control = STATE.replace("/state", "/control")
     msgs = [
         *sample_log(),
-        (control, pack(seq=0, t=1.0, command="start", source="intruder@x", run="r"), T0_NS + 1),
-        (control, pack(seq=1, t=7.3, command="start", source="orchestrator@lab", run="r"),
+        (control, pack(seq=0, t=1.0, command="start", source="intruder@x", run="r1"),
+         T0_NS + 1),
+        # a launcher of another run (its start refused by the services, kept by the logger)
+        (control, pack(seq=1, t=0.5, command="start", source="orchestrator@old", run="r0"),
          T0_NS + 2),
-        (control, pack(seq=2, t=9.0, command="start", source="orchestrator@lab", run="r"),
-         T0_NS + 3)]
-    writer = write(tmp_path / "op", msgs)
+        (control, pack(seq=2, t=7.3, command="start", source="orchestrator@lab", run="r1"),
+         T0_NS + 3),
+        (control, pack(seq=3, t=9.0, command="start", source="orchestrator@lab", run="r1"),
+         T0_NS + 4),
+        # another rig in the same log, started at its own time
+        ("rthm/lab2/control", pack(seq=0, t=2.0, command="start", source="orchestrator@lab",
+                                   run="r1"), T0_NS + 5),
+        ("rthm/lab2/state", pack(seq=0, t=2.5, x_P=0.1), T0_NS + 6)]
+    with LogWriter(tmp_path / "op", drain_interval=0.0, metadata=run_metadata(
+            config_toml=CONFIG_TOML, extra={"run": "r1"})) as writer:
+        for key, payload, recv in msgs:
+            assert writer.enqueue(key, payload, recv)
     out = tmp_path / "out"
     state_t = np.array([msgpack.unpackb(p)["t"] for k, p, _ in msgs if k == STATE])
     [mat_path] = export(writer.files, "mat", out)
     mat = sio.loadmat(mat_path)
-    assert float(mat["test_start"].ravel()[0]) == 7.3
-    np.testing.assert_allclose(mat["state"]["t_test"][0, 0].ravel(), state_t - 7.3)
+    assert float(mat["test_start"]["lab1"][0, 0].ravel()[0]) == 7.3
+    assert float(mat["test_start"]["lab2"][0, 0].ravel()[0]) == 2.0
+    np.testing.assert_allclose(mat["lab1_state"]["t_test"][0, 0].ravel(), state_t - 7.3)
+    np.testing.assert_allclose(mat["lab2_state"]["t_test"][0, 0].ravel(), [0.5])
+    assert "t_test" not in mat["log_gaps"].dtype.names  # not a rig's stream
     export(writer.files, "csv", out)
-    table = np.genfromtxt(out / "op_csv" / "state.csv", delimiter=",", names=True)
+    table = np.genfromtxt(out / "op_csv" / "lab1_state.csv", delimiter=",", names=True)
     np.testing.assert_allclose(table["t_test"], state_t - 7.3)
     export(writer.files, "parquet", out)
     tab = pq.read_table(out / "op_parquet" / "force_ref.parquet")

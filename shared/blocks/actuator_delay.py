@@ -171,6 +171,7 @@ class ActuatorDelayEstimator:
         self._last_shift: tuple[bool, float] | None = None  # (hold model, shift) accepted
         self._generation = 0  # reset() counts up: a search of older data is not taken
         self._pending: Future[_Outcome] | None = None
+        self.stopped = False  # set by the owner at its close(): no more windows
         self._last_t = math.nan
         self._started = False  # a measurement has replaced ``initial``
         self._median_of, self._median = -1, math.nan
@@ -220,13 +221,16 @@ class ActuatorDelayEstimator:
                 self._take(future.result())
             except Exception:  # a search that failed teaches nothing
                 s.rejected += 1
-        if now >= self._next and self._pending is None:
+        if now >= self._next and self._pending is None and not self.stopped:
             self._next = now + p.every
             snapshot = self._snapshot()
             if self.runner is None:
                 self._take(self._search_window(snapshot))
             else:
-                self._pending = self.runner.submit(self._search_window, snapshot)
+                try:
+                    self._pending = self.runner.submit(self._search_window, snapshot)
+                except RuntimeError:  # the executor was shut down: no more windows
+                    self.stopped = True
         if self._raw and math.isfinite(self._last_t):
             if self._median_of != s.valid:  # the median changes only with a new window
                 self._median_of, self._median = s.valid, float(np.median(np.asarray(self._raw)))

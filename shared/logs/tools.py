@@ -23,11 +23,13 @@ appearance (``v``, ``seq``, ``t``, …; a field missing from a message is NaN). 
 names are made valid MATLAB identifiers: ``rthm/lab1/state`` → ``state``,
 ``rthm/lab1/health/sensing`` → ``health_sensing``, ``rthm/_log/gaps`` → ``log_gaps``; if two rigs
 share a stream name the rig is kept (``lab1_state``). A payload field named like one of the three
-time columns is renamed ``payload_<name>``. Where the log holds the test's start (the first
-``start`` an orchestrating launcher put on ``control``: :func:`test_start`), every table with a
-payload ``t`` gets a last column ``t_test`` = ``t`` − that start [s], the time of the report and
-of ``timeseries.*`` (they differ when an operator started the test at the console), and the
-start itself is ``test_start`` in ``mat`` and ``rthm.test_start`` in Parquet's metadata. In
+time columns is renamed ``payload_<name>``. Where the log holds a rig's test start (the first
+``start`` an orchestrating launcher put on ``rthm/<rig>/control``, of the run the logger wrote
+into the log's metadata: :func:`test_start`), every table of that rig with a float payload
+``t`` gets a last column ``t_test`` = ``t`` − that start [s], the time of the report and of
+``timeseries.*`` (they differ when an operator started the test at the console), and the start
+itself is ``test_start`` in ``mat`` (a struct by rig if the log has several) and
+``rthm.test_start`` in Parquet's metadata. In
 ``mcap-json``, messages that are not a msgpack map are left out and non-finite floats become
 ``null``.
 """
@@ -505,23 +507,47 @@ def stream_names(keys: Iterable[str]) -> dict[str, str]:
     return names
 
 
-def test_start(streams: dict[str, StreamData]) -> float | None:
-    """The rig time [s] of the test's start in the log: the first ``start`` that an
-    orchestrating launcher (source ``orchestrator@…``) put on a ``control`` key; None if the
-    log holds none. An operator at the console starts the test when ready, so test time 0 is
-    there, not at the rig clock's 0 (the report's and ``timeseries.*``'s time)."""
-    starts = []
+def test_start(streams: dict[str, StreamData], run: str = "") -> dict[str, float]:
+    """Each rig's test start in the log [s, rig time]: the first ``start`` an orchestrating
+    launcher (source ``orchestrator@…``) put on ``rthm/<rig>/control``, of run ``run`` when
+    given (the logger keeps the starts of another run, which the services refused, too; the
+    launcher's :func:`rthm.launcher.collect.test_start` reads it alike). An operator at the
+    console starts the test when ready, so test time 0 is there, not at the rig clock's 0 (the
+    report's and ``timeseries.*``'s time)."""
+    starts: dict[str, float] = {}
     for key, stream in streams.items():
-        if key.count("/") != 2 or not key.startswith("rthm/") or not key.endswith("/control"):
+        parts = key.split("/")
+        if len(parts) != 3 or parts[0] != "rthm" or parts[2] != "control":
             continue
-        t, command, source = (stream.fields.get(n) for n in ("t", "command", "source"))
-        if not isinstance(t, np.ndarray) or not isinstance(command, list) \
-                or not isinstance(source, list):
+        t, command, source, runs = (stream.fields.get(n) for n in ("t", "command", "source",
+                                                                     "run"))
+        if t is None or not isinstance(command, list) or not isinstance(source, list):
             continue
-        starts += [float(ti) for ti, c, src in zip(t, command, source, strict=True)
-                   if c == "start" and isinstance(src, str) and src.startswith("orchestrator@")
-                   and math.isfinite(float(ti))]
-    return min(starts) if starts else None
+        for i, (c, src) in enumerate(zip(command, source, strict=True)):
+            if c != "start" or not (isinstance(src, str) and src.startswith("orchestrator@")):
+                continue
+            if run and (not isinstance(runs, list) or runs[i] != run):
+                continue
+            try:
+                ti = float(t[i])
+            except (TypeError, ValueError):
+                continue
+            if math.isfinite(ti) and ti < starts.get(parts[1], math.inf):
+                starts[parts[1]] = ti
+    return starts
+
+
+def _log_run(paths: Sequence[Path]) -> str:
+    """The run id the logger wrote into the log's metadata ('' for a log from before it did)."""
+    for name, entries in read_metadata(paths):
+        if name == "rthm" and entries.get("run"):
+            return entries["run"]
+    return ""
+
+
+def _start_of(key: str, starts: dict[str, float]) -> float | None:
+    parts = key.split("/")
+    return starts.get(parts[1]) if len(parts) >= 3 and parts[0] == "rthm" else None
 
 
 def table(stream: StreamData, t0: float | None = None) -> dict[str, np.ndarray | list[Any]]:
@@ -577,17 +603,19 @@ def _jsonable(value: Any) -> Any:
     return str(value)
 
 
-def _export_mat(streams: dict[str, StreamData], path: Path) -> list[Path]:
+def _export_mat(streams: dict[str, StreamData], path: Path,
+                starts: dict[str, float]) -> list[Path]:
     from scipy import io as sio
 
     names = stream_names(streams)
-    t0 = test_start(streams)
     mat: dict[str, Any] = {}
-    if t0 is not None:
-        mat["test_start"] = t0
+    if len(starts) == 1:
+        mat["test_start"] = next(iter(starts.values()))
+    elif starts:  # one per rig
+        mat["test_start"] = {matlab_name(rig): t0 for rig, t0 in starts.items()}
     for key, stream in streams.items():
         struct_: dict[str, Any] = {"key": key}
-        for col, values in table(stream, t0).items():
+        for col, values in table(stream, _start_of(key, starts)).items():
             if isinstance(values, list):
                 cell = np.empty(len(values), dtype=object)
                 cell[:] = [_text(v) for v in values]
@@ -599,15 +627,16 @@ def _export_mat(streams: dict[str, StreamData], path: Path) -> list[Path]:
     return [path]
 
 
-def _export_parquet(streams: dict[str, StreamData], folder: Path) -> list[Path]:
+def _export_parquet(streams: dict[str, StreamData], folder: Path,
+                    starts: dict[str, float]) -> list[Path]:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     folder.mkdir(parents=True, exist_ok=True)
     written = []
-    t0 = test_start(streams)
     for key, name in stream_names(streams).items():
         arrays = {}
+        t0 = _start_of(key, starts)
         for col, values in table(streams[key], t0).items():
             try:
                 arrays[col] = pa.array(values)
@@ -634,12 +663,12 @@ def _csv_cell(value: Any) -> str:
     return _text(value)
 
 
-def _export_csv(streams: dict[str, StreamData], folder: Path) -> list[Path]:
+def _export_csv(streams: dict[str, StreamData], folder: Path,
+                starts: dict[str, float]) -> list[Path]:
     folder.mkdir(parents=True, exist_ok=True)
     written = []
-    t0 = test_start(streams)
     for key, name in stream_names(streams).items():
-        cols = table(streams[key], t0)
+        cols = table(streams[key], _start_of(key, starts))
         path = folder / f"{name}.csv"
         with open(path, "w", newline="") as f:
             out = csv.writer(f, lineterminator="\n")
@@ -717,11 +746,12 @@ def export(paths: PathLike | Iterable[PathLike], fmt: str, out: PathLike | None 
     if fmt == "mcap-json":
         return _export_mcap_json(files, folder / f"{stem}.json.mcap")
     streams = read_log(files)
+    starts = test_start(streams, _log_run(files))
     if fmt == "mat":
-        return _export_mat(streams, folder / f"{stem}.mat")
+        return _export_mat(streams, folder / f"{stem}.mat", starts)
     if fmt == "parquet":
-        return _export_parquet(streams, folder / f"{stem}_parquet")
-    return _export_csv(streams, folder / f"{stem}_csv")
+        return _export_parquet(streams, folder / f"{stem}_parquet", starts)
+    return _export_csv(streams, folder / f"{stem}_csv", starts)
 
 
 # --- command line ------------------------------------------------------------------------

@@ -117,12 +117,19 @@ def horizon_held(t: np.ndarray, signals: Mapping[str, np.ndarray],
     (``predictor.horizon`` ± ``predictor.horizon_band``), with the horizon measured: the
     horizon was held at the band's edge, short of what the rig needs. None if it was not."""
     meter = kpis.get("actuator_delay")
-    if not isinstance(meter, Mapping) or meter.get("source") != "measured" \
-            or "actuator_delay" not in signals or len(meter.get("band") or ()) != 2:
-        return None
-    lo, hi = (float(x) for x in meter["band"])
+    band = _band(meter)
+    if band is None or meter is None or "actuator_delay" not in signals \
+            or not meter["windows"]:
+        return None  # typed, nothing measured, or a kpis.json from before the band
+    lo, hi = band
     delay = np.asarray(signals["actuator_delay"], dtype=float)
-    out = np.isfinite(delay) & ((delay > hi + 1e-9) | (delay < lo - 1e-9))
+    # before the first window the signal is the typed guess (clamped to the 0.2 s search)
+    changed = np.flatnonzero(np.isfinite(delay) & (delay != delay[0])) if delay.size \
+        else np.zeros(0, dtype=int)
+    measured = np.zeros(delay.size, dtype=bool)
+    if changed.size:
+        measured[int(changed[0]):] = True
+    out = measured & np.isfinite(delay) & ((delay > hi + 1e-9) | (delay < lo - 1e-9))
     if not out.any():
         return None
     starts = [s for s, _ in _events(t, out, delay)]
@@ -135,6 +142,22 @@ def horizon_held(t: np.ndarray, signals: Mapping[str, np.ndarray],
                     f"t = {starts[0]:.1f} s, up to {1e3 * worst:.1f} ms: the horizon was held "
                     f"at the band's edge instead of making up the rig's delay; type "
                     f"predictor.horizon nearer the measurement"}
+
+
+def _band(meter: Any) -> tuple[float, float] | None:
+    """The horizon's band [s] of a measured ``actuator_delay`` KPI, or None."""
+    if not isinstance(meter, Mapping) or meter.get("source") != "measured":
+        return None
+    band = meter.get("band")
+    try:
+        lo, hi = (float(x) for x in band)  # type: ignore[union-attr]
+    except (TypeError, ValueError):
+        return None
+    windows = meter.get("windows")
+    if not (isinstance(windows, int | float) and math.isfinite(lo) and math.isfinite(hi)
+            and lo <= hi):
+        return None
+    return lo, hi
 
 
 def _force_rate(result: RunResult) -> float | None:
@@ -177,6 +200,8 @@ def checked(result: RunResult) -> list[str]:
         out.append("lost samples")
     if "overruns" in kpis:
         out.append("loop overruns")
+    if _band(kpis.get("actuator_delay")) is not None and "actuator_delay" in sig:
+        out.append("a measured actuator delay outside the horizon's band")
     if "latency" in sig and np.isfinite(np.asarray(sig["latency"], dtype=float)).any():
         out.append("loop-latency spikes")
     if _force_rate(result) is not None:
