@@ -178,14 +178,17 @@ def test_missing_source(tmp_path: Path) -> None:
 
 # -- MCAP logs ----------------------------------------------------------------------------------
 def _record(config: Config, stem: Path, *, streams: tuple[str, ...],
-            lost: frozenset[int] = frozenset()) -> tuple[Path, dict]:
+            lost: frozenset[int] = frozenset(), start: float | None = None,
+            ) -> tuple[Path, dict]:
     """A hybrid loop on the virtual rig, published as the services would, into an MCAP log.
 
     Order per sample (as sensing, estimation, actuation, substructure): raw frame → ``sense``;
     calibrated → ``state``; estimation step → ``predicted``; the reference computed from the
     previous sample (one period of loop latency) → command → ``motor_cmd``; the latency →
     ``latency``, fed to the estimation before the next sample; substructure step →
-    ``force_ref``. Returns the file and the estimates as the loop computed them.
+    ``force_ref``. With ``start``, the orchestrating launcher's start at that rig time goes
+    on ``control`` first (an operator's Start). Returns the file and the estimates as the loop
+    computed them.
     """
     c = config
     T = c.loop.period
@@ -211,6 +214,9 @@ def _record(config: Config, stem: Path, *, streams: tuple[str, ...],
         seq[stream] += 1
         clock[0] += 1000
 
+    if start is not None:
+        writer.enqueue("rthm/lab/control", messages.encode(
+            "control", seq=0, t=start, command="start", source="orchestrator@lab", run="r"), 0)
     pending: tuple[float, float] | None = None
     force_ref = tension
     for k in range(round(c.run.duration / T)):
@@ -286,6 +292,19 @@ def test_mcap_log_with_another_horizon(hybrid_config: Config, tmp_path: Path,
     cols = _columns(out / "replay.csv")
     assert {"recorded_theta_w_pred", "theta_w_pred", "x_pred"} <= set(cols)
     assert not math.isnan(cols["theta_M_cmd"][0])
+    assert "t_test" not in cols  # no start in this log: rig time is the only time
+
+
+def test_a_replay_of_an_operators_log_carries_its_test_time(hybrid_config: Config,
+                                                            tmp_path: Path) -> None:
+    """An operator started the test at rig time 3.46 s: replay.csv has t_test = t − 3.46."""
+    path, _ = _record(hybrid_config, tmp_path / "log" / "run", streams=ALL_STREAMS,
+                      start=3.46)
+    rec, out, _ = replay.run_replay(path)
+    assert rec.test_start == 3.46
+    csv_path, _ = replay.write_replay(rec, out, {}, tmp_path / "replay")
+    cols = _columns(csv_path)
+    np.testing.assert_allclose(cols["t_test"], cols["t"] - 3.46)
 
 
 def test_a_sample_lost_on_the_way_to_the_log_keeps_the_grid(hybrid_config: Config,

@@ -537,7 +537,7 @@ def test_start(streams: dict[str, StreamData], run: str = "") -> dict[str, float
     return starts
 
 
-def _log_run(paths: Sequence[Path]) -> str:
+def log_run(paths: Sequence[Path]) -> str:
     """The run id the logger wrote into the log's metadata ('' for a log from before it did)."""
     for name, entries in read_metadata(paths):
         if name == "rthm" and entries.get("run"):
@@ -746,7 +746,7 @@ def export(paths: PathLike | Iterable[PathLike], fmt: str, out: PathLike | None 
     if fmt == "mcap-json":
         return _export_mcap_json(files, folder / f"{stem}.json.mcap")
     streams = read_log(files)
-    starts = test_start(streams, _log_run(files))
+    starts = test_start(streams, log_run(files))
     if fmt == "mat":
         return _export_mat(streams, folder / f"{stem}.mat", starts)
     if fmt == "parquet":

@@ -89,6 +89,8 @@ class Recording:
     adaptive : whether the substructure's horizon added the measured latency
     enable_theta_M : motor angle the controller was armed with (None: the first sample's)
     recorded : recorded estimates and commands by name (those the source holds)
+    test_start : a log's test start [s, rig time] (:func:`rthm.logs.tools.test_start`; None:
+        a run directory, in test time already, or a log without one)
     """
 
     source: str
@@ -107,6 +109,7 @@ class Recording:
     adaptive: bool
     enable_theta_M: float | None = None
     recorded: dict[str, Array] = field(default_factory=dict)
+    test_start: float | None = None  # rig time of the test's start in a log (operator mode)
 
     def __len__(self) -> int:
         return int(self.t.size)
@@ -225,12 +228,14 @@ def _first_by_t(t: Array) -> dict[float, int]:
 
 def read_mcap(paths: Sequence[Path], config: Config | None = None) -> Recording:
     """Finished MCAP segments of one run (in order) → a :class:`Recording`."""
-    from rthm.logs.tools import read_log
+    from rthm.logs.tools import log_run, read_log, test_start
 
     if config is None:
         config = _config_of_log(paths)
     streams: dict[str, Any] = {}
-    for key, data in read_log(paths).items():
+    logged = read_log(paths)
+    starts = test_start(logged, log_run(paths))
+    for key, data in logged.items():
         try:
             name = messages.stream_of(key)
         except messages.DecodeError:
@@ -329,6 +334,7 @@ def read_mcap(paths: Sequence[Path], config: Config | None = None) -> Recording:
         force_meas=meas["force_meas"][pick], theta_M=meas["theta_M"][pick],
         force_ref=force_ref, active=active, running=running, latency=latency,
         horizon=horizon, adaptive=adaptive, enable_theta_M=enable, recorded=recorded,
+        test_start=next(iter(starts.values())) if len(starts) == 1 else None,
     )
 
 
@@ -521,6 +527,8 @@ def write_replay(rec: Recording, out: dict[str, Array], result: dict[str, Any],
     cols: dict[str, Array] = {"t": rec.t, "theta_e": rec.theta_e, "x_us": rec.x_us,
                               "force_meas": rec.force_meas, "theta_M": rec.theta_M,
                               "force_ref": rec.force_ref}
+    if rec.test_start is not None:  # the report's time, beside the log's rig time
+        cols["t_test"] = rec.t - rec.test_start
     cols.update(out)
     cols.update({f"recorded_{k}": v for k, v in rec.recorded.items()})
     csv_path = folder / "replay.csv"
