@@ -13,6 +13,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +38,16 @@ QUALITY_PRIORITY = 40 if LOOP_PRIORITY else 0
 """The loop of a test that judges its quality (the motion against MIL or the baseline) runs
 above every other test's loop, and such tests run one at a time (:data:`QUALITY`)."""
 QUALITY = pytest.mark.xdist_group("quality")
+
+
+def launcher_at(priority: int) -> Callable[[], None] | None:
+    """``preexec_fn`` for an ``rthm launch`` whose loop runs at ``priority``: the launcher at
+    the logger's level (``priority`` − 5). It hosts the Zenoh hub or router that the loop's
+    messages pass through: at normal priority, beside other tests' SCHED_FIFO launches, it
+    went 130-240 ms without a turn and the loop with it (a 186 ms latency spike in CI)."""
+    if not priority:
+        return None
+    return lambda: os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority - 5))
 
 
 def loop_priority(priority: int = LOOP_PRIORITY) -> list[str]:

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_distributed import LOOP_PRIORITY, QUALITY_PRIORITY, loop_priority
+from test_distributed import LOOP_PRIORITY, QUALITY_PRIORITY, launcher_at, loop_priority
 
 from rthm.blocks import kpis
 from rthm.cases import resolve
@@ -102,12 +102,12 @@ def stop(proc: subprocess.Popen[str]) -> str:
 
 
 def launch(tmp: Path, out: Path, duration: float, priority: int = LOOP_PRIORITY,
-           **hardware: object) -> subprocess.CompletedProcess[str]:
+           launcher: int = 0, **hardware: object) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [*RTHM, "launch", str(deployment(tmp, free_port(), **hardware)), "--case", "hybrid_case1",
          "--duration", str(duration), "--startup", str(STARTUP), "--out", str(out),
          *loop_priority(priority)],
-        capture_output=True, text=True, timeout=240)
+        capture_output=True, text=True, timeout=240, preexec_fn=launcher_at(launcher))
 
 
 @pytest.fixture(scope="module")
@@ -115,7 +115,10 @@ def hil_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
     tmp = tmp_path_factory.mktemp("hil")
     emulator = emulate(tmp, priority=QUALITY_PRIORITY)
     try:
-        run = launch(tmp, tmp / "run", 30.0, QUALITY_PRIORITY, **PATIENT)
+        # the launcher (the hub the loop's messages pass) at SCHED_FIFO too: this run is
+        # judged by its motion (its report, built at that priority, runs with nothing beside)
+        run = launch(tmp, tmp / "run", 30.0, QUALITY_PRIORITY, launcher=QUALITY_PRIORITY,
+                     **PATIENT)
     finally:
         emulator_err = stop(emulator)
     return {"run": run, "out": tmp / "run", "tmp": tmp, "emulator": emulator_err}

@@ -17,6 +17,7 @@ from test_distributed import (
     QUALITY,
     QUALITY_PRIORITY,
     free_port,
+    launcher_at,
     loop_priority,
     wait_for_rig_time,
 )
@@ -178,7 +179,10 @@ def attacked_run(tmp: Path, *, secure: bool, priority: int = LOOP_PRIORITY,
     proc = subprocess.Popen([*RTHM, "launch", str(dep), "--case", "hybrid_case1", "--duration",
                              "12", "--startup", "30", "--out", str(out), "--no-report",
                              *loop_priority(priority)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            # a quality run's router (in the launcher) above the others' loops
+                            preexec_fn=launcher_at(priority if priority >= QUALITY_PRIORITY
+                                                   else 0))
     try:
         wait_for_rig_time(out, 2.0)
         subprocess.run(attacker, check=True, timeout=60, capture_output=True, text=True)
