@@ -79,7 +79,6 @@ class RigService(Service):
         warm_up(c.rig.motor_lag)  # numpy's first calls, not in the first window
         self._delay_published = -math.inf
         self._position_t = -math.inf
-        self._fed = -math.inf  # acknowledgement time of the last target fed to the meter
         try:
             self.backend.configure()
         except BackendError as exc:
@@ -113,13 +112,17 @@ class RigService(Service):
         self.publish("sense", t, counter=frame.counter, encoder_count=frame.encoder_count,
                      us_echo=frame.us_echo, bridge_voltage=frame.bridge_voltage,
                      motor_position=frame.motor_position)
-        self._measure_delay(t, frame.motor_position)
+        drive = self.backend.drive()
+        acked = drive is not None and drive["acknowledged"] > self._acknowledged
+        if acked:
+            assert drive is not None
+            self._acknowledged = drive["acknowledged"]
+        self._measure_delay(t, frame.motor_position, drive, acked)
         truth = self.backend.truth()
         if truth is not None:
             self.publish("truth", t, cmd_delay=_finite(self.cmd_delay), **truth)
-        drive = self.backend.drive()
-        if drive is not None and drive["acknowledged"] > self._acknowledged:
-            self._acknowledged = drive["acknowledged"]
+        if acked:
+            assert drive is not None
             # the drive knows when the target reached the rig; the stream is stamped with the
             # sample time the actuation computed it from
             sample = self._sample_of.get(drive["t_cmd"], drive["t_cmd"])
@@ -131,18 +134,18 @@ class RigService(Service):
 
     ACTUATOR_PERIOD = 0.1  # s between ``actuator`` publications
 
-    def _measure_delay(self, t: float, position: float) -> None:
-        """Feed the read-back to the actuator-delay estimate; publish it at 10 Hz."""
+    def _measure_delay(self, t: float, position: float, drive: dict[str, float] | None,
+                       acked: bool) -> None:
+        """Feed the read-back (and, on hardware, a target the drive newly ``acked``) to the
+        actuator-delay estimate; publish it at 10 Hz."""
         meter = self.delay_meter
         if self.enabled:
-            drive = self.backend.drive()
             if self.hardware.backend == "virtual":  # the frame's motor angle is the one at t
                 meter.position(t, position)
             elif drive is not None:
-                if drive["acknowledged"] > self._fed:
+                if acked:
                     # hardware: a target the controller took (the line may carry fewer than
                     # the loop sends), from the sample it was computed from
-                    self._fed = drive["acknowledged"]
                     meter.command(self._sample_of.get(drive["t_cmd"], drive["t_cmd"]),
                                   drive["target"], drive["acknowledged"])
                 if drive["position_t"] > self._position_t:
@@ -275,8 +278,7 @@ class RigService(Service):
             backend.close()
         worker = getattr(self, "_delay_worker", None)
         if worker is not None:
-            self.delay_meter.runner = None  # a loop still running (a group's late member)
-            self.delay_meter.stopped = True  # … estimates no more
+            self.delay_meter.stopped = True  # a loop still running (a group's late member)
             worker.shutdown(wait=False, cancel_futures=True)
             sys.setswitchinterval(self._switch_interval)
 

@@ -225,10 +225,10 @@ class ActuatorDelayEstimator:
             self._next = now + p.every
             snapshot = self._snapshot()
             if self.runner is None:
-                self._take(self._search_window(snapshot))
+                self._take(self._window(snapshot))
             else:
                 try:
-                    self._pending = self.runner.submit(self._search_window, snapshot)
+                    self._pending = self.runner.submit(self._window, snapshot)
                 except RuntimeError:  # the executor was shut down: no more windows
                     self.stopped = True
         if self._raw and math.isfinite(self._last_t):
@@ -266,57 +266,53 @@ class ActuatorDelayEstimator:
             self._raw.append(out.raw)
         s.raw, s.correlation = out.raw, out.correlation
 
-    def _search_window(self, w: _Snapshot) -> _Outcome:
-        """The window's (delay, correlation), or NaN if it tells nothing; reads only ``w``,
-        ``params`` and ``lag``."""
-        raw, corr, lock, locked, shift = self._window(w)
-        return _Outcome(raw, corr, lock, locked, shift, w.generation)
-
-    def _window(self, w: _Snapshot) -> tuple[float, float, float, bool,
-                                              tuple[bool, float] | None]:
-        """(delay, correlation, lock, locked, accepted shift) of a window; the delay NaN if
-        it tells nothing, the shift None if none was accepted."""
+    def _window(self, w: _Snapshot) -> _Outcome:
+        """A window's delay (NaN if it tells nothing), correlation, lock and accepted shift
+        (None if none); reads only ``w``, ``params`` and ``lag`` (it may run in a worker)."""
         p = self.params
         lock, locked = 0.0, w.locked
+
+        def nothing(corr: float = math.nan) -> _Outcome:
+            return _Outcome(math.nan, corr, lock, locked, None, w.generation)
+
         if w.tp.size < 20 or w.tc.size < 20:
-            return math.nan, math.nan, lock, locked, None
+            return nothing()
         tc, xc, ta, tp, xp = w.tc, w.xc, w.ta, w.tp, w.xp
         # read-back samples whose commands cover every shift searched
         keep = (tp - p.max_delay >= ta[0]) & (tp <= ta[-1])
         tp, xp = tp[keep], xp[keep]
         if tp.size < 20 or tp[-1] - tp[0] < p.window / 2:
-            return math.nan, math.nan, lock, locked, None
+            return nothing()
         lock = _phase_locked(ta, tp)
         locked = lock > (p.unlocked if locked else p.locked)  # hysteresis
         holds = np.diff(ta)
         hold = float(np.median(holds)) if holds.size else 0.0
         # the hold model where it is needed and can be told from the read-backs: a hold long
         # enough to move a plain estimate (by up to H/2), a lag long enough to show within it
-        long_hold = self.lag is not None and locked and hold >= p.hold_min
-        if long_hold and self.lag is not None and self.lag < hold / 8:
+        held = self.lag is not None and locked and hold >= p.hold_min
+        lag = self.lag if held and self.lag is not None else 0.0
+        if held and lag < hold / 8:
             # a motor this fast is a staircase read at one point of each step: where in the
             # hold its step came cannot be told (a plain estimate is off by up to H/2)
-            return math.nan, math.nan, lock, locked, None
-        held = long_hold
+            return nothing()
         y = _detrend(tp, xp)
         if float(np.sqrt(np.mean(y * y))) < p.min_motion:
-            return math.nan, math.nan, lock, locked, None
+            return nothing()
         plain = lambda u: np.interp(u, tc, xc)  # noqa: E731  the command D later
         centre = w.last_shift[1] if w.last_shift is not None \
             and w.last_shift[0] == held else None
-        lag = self.lag if held and self.lag is not None else 0.0
         # held: the lagged staircase of the targets, d after the drive took each
         model = _held(ta, xc, lag) if held else plain
         shift, best = self._search(model, tp, y, centre)
         if math.isnan(shift):
-            return math.nan, best, lock, locked, None
+            return nothing(best)
         x = _detrend(tp, model(tp - shift))
         gain = float(x @ y) / float(x @ x) if float(x @ x) > 0 else math.nan
         if not abs(gain - 1.0) <= p.max_gain_error:
-            return math.nan, best, lock, locked, None  # follows, not one to one: saturated
+            return nothing(best)  # it follows, but not one to one: saturated or slack
         accepted = (held, shift)
         if not held:
-            return shift, best, lock, locked, accepted
+            return _Outcome(shift, best, lock, locked, accepted, w.generation)
         # the fitted motor's own phase delay from the targets' sample times: the same search,
         # on the model's angle at times spread over the holds (as a plain estimate of a motor
         # read back at every phase would be), near d + the hold's mean age + H/2 + τ
@@ -325,8 +321,8 @@ class ActuatorDelayEstimator:
         guess = shift + float(np.mean(ta - tc)) + hold / 2 + lag
         delay, _ = self._search(plain, grid, ym, guess, span=p.band / 2, threshold=0.9)
         if not 0.0 <= delay <= p.max_delay:
-            return math.nan, best, lock, locked, None  # beyond the search (NaN: the edge)
-        return delay, best, lock, locked, accepted
+            return nothing(best)  # beyond the search (NaN: its peak at the edge)
+        return _Outcome(delay, best, lock, locked, accepted, w.generation)
 
     def _search(self, model: Callable[[np.ndarray], np.ndarray], tp: np.ndarray,
                 y: np.ndarray, centre: float | None, span: float | None = None,

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from rthm.config import Config, ConfigError
-from rthm.logs.tools import read_valid
+from rthm.logs.tools import first_start, read_valid
 from rthm.transport.bus import epoch_run
 
 
@@ -33,18 +33,15 @@ def model_times(force_ref: dict[str, np.ndarray] | None,
 
 
 def test_start(streams: dict[str, dict[str, np.ndarray]], run: str = "") -> float:
-    """The rig time the test began at: the ``t`` of the orchestrating launcher's first start
-    in the log, of run ``run`` when given (the logger keeps the starts the services refused,
-    too); 0 when the log holds none. An operator at the console starts the test when ready,
-    so its time 0 is there, not at the rig clock's 0."""
+    """The rig time the test began at (:func:`rthm.logs.tools.first_start` on the log's
+    ``control``, of run ``run`` when given); 0 when the log holds none. An operator at the
+    console starts the test when ready, so its time 0 is there, not at the rig clock's 0."""
     control = streams.get("control")
-    if control is None or not control["t"].size:
+    if control is None:
         return 0.0
-    ours = (control["command"] == "start") & np.char.startswith(
-        control["source"].astype(str), "orchestrator@")
-    if run:
-        ours &= control["run"].astype(str) == run
-    return float(np.min(control["t"][ours])) if ours.any() else 0.0
+    start = first_start(control["t"], control["command"].tolist(), control["source"].tolist(),
+                        control["run"].tolist(), run)
+    return 0.0 if start is None else start
 
 
 def collect(out: Path, config: Config, case: str) -> Any:

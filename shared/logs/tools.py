@@ -507,13 +507,32 @@ def stream_names(keys: Iterable[str]) -> dict[str, str]:
     return names
 
 
+def first_start(t: Sequence[Any] | np.ndarray, command: Sequence[Any], source: Sequence[Any],
+                runs: Sequence[Any] | None, run: str = "") -> float | None:
+    """The earliest ``t`` of a ``start`` that an orchestrating launcher (source
+    ``orchestrator@…``) put on ``control``, of run ``run`` when given (the logger keeps the
+    starts of another run, which the services refused, too); None if there is none. The one
+    rule of the test's start, for the launcher's report (:func:`rthm.launcher.collect.
+    test_start`), the exports and the replay."""
+    best = math.inf
+    for i, (c, src) in enumerate(zip(command, source, strict=True)):
+        if c != "start" or not (isinstance(src, str) and src.startswith("orchestrator@")):
+            continue
+        if run and (runs is None or runs[i] != run):
+            continue
+        try:
+            ti = float(t[i])
+        except (TypeError, ValueError):
+            continue
+        if math.isfinite(ti) and ti < best:
+            best = ti
+    return best if math.isfinite(best) else None
+
+
 def test_start(streams: dict[str, StreamData], run: str = "") -> dict[str, float]:
-    """Each rig's test start in the log [s, rig time]: the first ``start`` an orchestrating
-    launcher (source ``orchestrator@…``) put on ``rthm/<rig>/control``, of run ``run`` when
-    given (the logger keeps the starts of another run, which the services refused, too; the
-    launcher's :func:`rthm.launcher.collect.test_start` reads it alike). An operator at the
-    console starts the test when ready, so test time 0 is there, not at the rig clock's 0 (the
-    report's and ``timeseries.*``'s time)."""
+    """Each rig's test start in the log [s, rig time]: :func:`first_start` on
+    ``rthm/<rig>/control``. An operator at the console starts the test when ready, so test
+    time 0 is there, not at the rig clock's 0 (the report's and ``timeseries.*``'s time)."""
     starts: dict[str, float] = {}
     for key, stream in streams.items():
         parts = key.split("/")
@@ -523,17 +542,9 @@ def test_start(streams: dict[str, StreamData], run: str = "") -> dict[str, float
                                                                      "run"))
         if t is None or not isinstance(command, list) or not isinstance(source, list):
             continue
-        for i, (c, src) in enumerate(zip(command, source, strict=True)):
-            if c != "start" or not (isinstance(src, str) and src.startswith("orchestrator@")):
-                continue
-            if run and (not isinstance(runs, list) or runs[i] != run):
-                continue
-            try:
-                ti = float(t[i])
-            except (TypeError, ValueError):
-                continue
-            if math.isfinite(ti) and ti < starts.get(parts[1], math.inf):
-                starts[parts[1]] = ti
+        start = first_start(t, command, source, runs if isinstance(runs, list) else None, run)
+        if start is not None:
+            starts[parts[1]] = start
     return starts
 
 
